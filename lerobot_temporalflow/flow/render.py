@@ -1,0 +1,151 @@
+"""Robot-only position + link-ID renderer on the policy plane (paper §III-B: "a robot-only renderer gives each visible
+robot source pixel p its 3-D surface intersection and owning link").
+
+A z-buffer triangle rasterizer in numba, rendering directly at 224x224 with the policy-plane intrinsics (exact for a
+pinhole, 2-3x cheaper than render-then-resize; notes/flow-label-rendering §3). Per pixel it returns the owning link and
+the surface point *in that link's frame* (perspective-correct barycentrics of the winning triangle at the pixel
+centre), so transporting a point to another time is one projection with that time's link->image matrix, and the
+5 mm residual test needs no inverse transform (a rigid motion preserves distances).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from lerobot_temporalflow.flow.camera import Camera
+from lerobot_temporalflow.flow.robot import RobotModel
+
+
+@numba.njit(cache=True, nogil=True)
+def _project_vertices(verts, vlink, link_P, sx, sy, sw):
+    for i in range(verts.shape[0]):
+        P = link_P[vlink[i]]
+        x, y, z = verts[i, 0], verts[i, 1], verts[i, 2]
+        u = P[0, 0] * x + P[0, 1] * y + P[0, 2] * z + P[0, 3]
+        v = P[1, 0] * x + P[1, 1] * y + P[1, 2] * z + P[1, 3]
+        w = P[2, 0] * x + P[2, 1] * y + P[2, 2] * z + P[2, 3]  # camera-frame depth (K' has last row 0 0 1)
+        sw[i] = w
+        if w != 0.0:
+            sx[i] = u / w
+            sy[i] = v / w
+        else:
+            sx[i] = 0.0
+            sy[i] = 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _rasterize(faces, sx, sy, sw, x0, y0, x1, y1, front_sign, cull, znear, depth, fid):
+    for f in range(faces.shape[0]):
+        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+        wa, wb, wc = sw[a], sw[b], sw[c]
+        if wa <= znear or wb <= znear or wc <= znear:
+            continue  # near-plane clipping is not implemented: such triangles are dropped (documented limitation)
+        ax, ay, bx, by, cx, cy = sx[a], sy[a], sx[b], sy[b], sx[c], sy[c]
+        # pixel centres (i + 0.5) inside the bbox, clamped to the image-content rectangle
+        ix0 = max(int(math.ceil(min(ax, bx, cx) - 0.5)), x0)
+        ix1 = min(int(math.floor(max(ax, bx, cx) - 0.5)), x1 - 1)
+        if ix0 > ix1:
+            continue
+        iy0 = max(int(math.ceil(min(ay, by, cy) - 0.5)), y0)
+        iy1 = min(int(math.floor(max(ay, by, cy) - 0.5)), y1 - 1)
+        if iy0 > iy1:
+            continue
+        area = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+        if area == 0.0:
+            continue
+        if cull and area * front_sign <= 0.0:
+            continue
+        inv = 1.0 / area
+        ia, ib, ic = 1.0 / wa, 1.0 / wb, 1.0 / wc
+        for py in range(iy0, iy1 + 1):
+            fy = py + 0.5
+            for px in range(ix0, ix1 + 1):
+                fx = px + 0.5
+                e0 = ((bx - fx) * (cy - fy) - (by - fy) * (cx - fx)) * inv
+                if e0 < 0.0:
+                    continue
+                e1 = ((cx - fx) * (ay - fy) - (cy - fy) * (ax - fx)) * inv
+                if e1 < 0.0:
+                    continue
+                e2 = ((ax - fx) * (by - fy) - (ay - fy) * (bx - fx)) * inv
+                if e2 < 0.0:
+                    continue
+                z = 1.0 / (e0 * ia + e1 * ib + e2 * ic)  # 1/z is affine in screen space
+                if z < depth[py, px]:
+                    depth[py, px] = z
+                    fid[py, px] = f
+
+
+@numba.njit(cache=True, nogil=True)
+def _resolve(faces, verts, vlink, sx, sy, sw, fid, link, xl):
+    H, W = fid.shape
+    for py in range(H):
+        fy = py + 0.5
+        for px in range(W):
+            f = fid[py, px]
+            if f < 0:
+                link[py, px] = -1
+                continue
+            a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+            ax, ay, bx, by, cx, cy = sx[a], sy[a], sx[b], sy[b], sx[c], sy[c]
+            fx = px + 0.5
+            inv = 1.0 / ((bx - ax) * (cy - ay) - (by - ay) * (cx - ax))
+            e0 = ((bx - fx) * (cy - fy) - (by - fy) * (cx - fx)) * inv / sw[a]
+            e1 = ((cx - fx) * (ay - fy) - (cy - fy) * (ax - fx)) * inv / sw[b]
+            e2 = ((ax - fx) * (by - fy) - (ay - fy) * (bx - fx)) * inv / sw[c]
+            s = e0 + e1 + e2  # perspective-correct barycentrics: exact surface point on the pixel-centre ray
+            for k in range(3):
+                xl[py, px, k] = (e0 * verts[a, k] + e1 * verts[b, k] + e2 * verts[c, k]) / s
+            link[py, px] = vlink[a]
+
+
+@dataclass
+class RenderBuffers:
+    """link (S, S) int32, -1 = background; xl (S, S, 3) float64 surface point in its link's frame; depth (S, S)."""
+
+    link: np.ndarray
+    xl: np.ndarray
+    depth: np.ndarray
+
+
+class Renderer:
+    """Renders one robot on one policy plane; buffers are reused between calls (copy what you keep)."""
+
+    def __init__(self, robot: RobotModel, size: int, cull: bool = True):
+        self.robot = robot
+        self.size = int(size)
+        self.cull = bool(cull)
+        self.verts = np.ascontiguousarray(robot.vertices, dtype=np.float64)
+        self.vlink = np.ascontiguousarray(robot.vertex_link, dtype=np.int32)
+        self.faces = np.ascontiguousarray(robot.faces, dtype=np.int32)
+        n = len(self.verts)
+        self._sx, self._sy, self._sw = np.empty(n), np.empty(n), np.empty(n)
+
+    def link_projections(self, P: np.ndarray, T_links: np.ndarray) -> np.ndarray:
+        """(3, 4) base->plane and (L, 4, 4) base<-link -> (L, 3, 4) link->plane."""
+        return np.ascontiguousarray(P @ T_links)
+
+    def render(self, link_P: np.ndarray, valid, mirrored: bool, znear: float = 1e-3, out: RenderBuffers | None = None):
+        S = self.size
+        if out is None:
+            out = RenderBuffers(np.empty((S, S), np.int32), np.zeros((S, S, 3)), np.empty((S, S)))
+        out.depth.fill(np.inf)
+        fid = np.full((S, S), -1, np.int32)
+        _project_vertices(self.verts, self.vlink, np.ascontiguousarray(link_P), self._sx, self._sy, self._sw)
+        # front faces (counter-clockwise seen from outside) have negative signed area in a y-down image; a mirrored
+        # plane mapping reverses that
+        front_sign = 1.0 if mirrored else -1.0
+        x0, y0, x1, y1 = valid
+        _rasterize(self.faces, self._sx, self._sy, self._sw, x0, y0, x1, y1, front_sign, self.cull, znear, out.depth, fid)
+        _resolve(self.faces, self.verts, self.vlink, self._sx, self._sy, self._sw, fid, out.link, out.xl)
+        return out
+
+    def render_camera(self, cam: Camera, T_links: np.ndarray, frame: int = 0, out: RenderBuffers | None = None):
+        """Render with camera `cam` (its frame `frame` if per-frame) at link poses (L, 4, 4)."""
+        P = cam.projections()[frame if cam.per_frame else 0]
+        m = cam.mapping
+        return self.render(self.link_projections(P, T_links), m.valid, m.mirrored, cam.znear, out)
