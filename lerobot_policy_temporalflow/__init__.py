@@ -1,0 +1,4 @@
+"""Discovery shim: LeRobot auto-imports installed distributions named ``lerobot_policy_*``
+(lerobot/utils/import_utils.py, ``register_third_party_plugins``); importing this registers ``temporalflow``."""
+
+import lerobot_temporalflow  # noqa: F401

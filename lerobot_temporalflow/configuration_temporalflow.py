@@ -1,0 +1,145 @@
+"""TemporalFlowConfig: pi05's config plus the temporal pathway (paper §III-C) and a backbone-size preset."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.configs.types import FeatureType
+from lerobot.policies.pi05.configuration_pi05 import PI05Config
+
+from .constants import is_flow_label_key
+from .temporal.attention_layout import HISTORY_MODES
+
+MODEL_SIZES = ("full", "small", "tiny")
+HISTORY_CACHES = ("async", "naive")
+PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"  # pi05's (gated) tokenizer, processor_pi05.py:139
+CHAR_TOKENIZER = "lerobot_temporalflow/char-tokenizer"  # built in code, needs no download (tokenization.py)
+
+
+@PreTrainedConfig.register_subclass("temporalflow")
+@dataclass
+class TemporalFlowConfig(PI05Config):
+    # Temporal pathway ------------------------------------------------------------------------------------------
+    # History offsets (long, short) in frames: V15 = frame t-15, V8 = frame t-8 (paper §III-A, 16-step chunks).
+    history_offsets: tuple[int, int] = (15, 8)
+    # Camera key giving history frames and flow labels (the head camera). None: the first camera of the dataset.
+    history_camera: str | None = None
+    # Table III rows: queries (Q8+Q15, ours) | q8_only | q15_only | multi_frame (raw history, no queries) | none (pi05).
+    history_mode: str = "queries"
+    # lambda_temp of eq. (objective). "2Q w/o flow" is history_mode=queries with flow_loss_weight=0.
+    flow_loss_weight: float = 1.0
+    # Huber delta of eq. (temploss), in the 224-normalized flow unit (0.02 ~ 4.5 px on the policy plane).
+    flow_huber_delta: float = 0.02
+    # Hidden width of the pointwise MLP in each flow decoder D_rho (eq. filmdecoder).
+    flow_decoder_hidden: int = 512
+
+    # Backbone --------------------------------------------------------------------------------------------------
+    # full: pi05 (PaliGemma gemma_2b + SigLIP So400m/14 + gemma_300m expert); small/tiny: same architecture, CPU sizes.
+    model_size: str = "full"
+    # Warm start: a pi05 checkpoint (hub id or local dir, e.g. lerobot/pi05_base) whose backbone weights load at
+    # construction; the new temporal modules start fresh. Keep pretrained_path unset for this (it would also load
+    # pi05's processors instead of ours, see lerobot_train.py make_pre_post_processors).
+    init_from_pi05: str | None = None
+    # Tokenizer name or local path. None: PaliGemma's for full size, the built-in char tokenizer otherwise.
+    tokenizer_name: str | None = None
+
+    # Inference -------------------------------------------------------------------------------------------------
+    # async: encode history frames in a background worker while the chunk executes; naive: 3 encodes per replan.
+    history_cache: str = "async"
+
+    # pi05 overrides: the paper executes 16-step chunks, which the (15, 8) offsets are aligned to.
+    n_action_steps: int = 16
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.history_mode not in HISTORY_MODES:
+            raise ValueError(f"history_mode={self.history_mode!r}: expected one of {HISTORY_MODES}")
+        if self.model_size not in MODEL_SIZES:
+            raise ValueError(f"model_size={self.model_size!r}: expected one of {MODEL_SIZES}")
+        if self.history_cache not in HISTORY_CACHES:
+            raise ValueError(f"history_cache={self.history_cache!r}: expected one of {HISTORY_CACHES}")
+        offsets = tuple(int(o) for o in self.history_offsets)
+        if len(offsets) != 2 or offsets[0] <= 0 or offsets[1] <= 0 or offsets[0] <= offsets[1]:
+            raise ValueError(
+                f"history_offsets={self.history_offsets!r}: expected two positive, strictly decreasing frame "
+                "offsets (long, short), e.g. (15, 8)"
+            )
+        self.history_offsets = offsets
+        if self.flow_loss_weight < 0:
+            raise ValueError(f"flow_loss_weight={self.flow_loss_weight}: must be >= 0")
+        if self.flow_huber_delta <= 0:
+            raise ValueError(f"flow_huber_delta={self.flow_huber_delta}: must be > 0")
+        if self.uses_history and self.n_action_steps != self.history_offsets[0] + 1:
+            logging.warning(
+                "n_action_steps=%d but history_offsets=%s assume %d-step chunks (paper: t-15 and t-8 are the start "
+                "and midpoint of the previous 16-step chunk); history still works, the offsets just lose that meaning",
+                self.n_action_steps,
+                self.history_offsets,
+                self.history_offsets[0] + 1,
+            )
+        if self.tokenizer_name is None:
+            self.tokenizer_name = PALIGEMMA_TOKENIZER if self.model_size == "full" else CHAR_TOKENIZER
+
+    # Which pieces of the temporal pathway this mode has --------------------------------------------------------
+    @property
+    def uses_history(self) -> bool:
+        return self.history_mode != "none"
+
+    @property
+    def history_frame_offsets(self) -> tuple[int, ...]:
+        """Offsets of the history frames in prefix order (long first, eq. prefix)."""
+        if self.history_mode == "none":
+            return ()
+        if self.history_mode == "q8_only":  # q8 reads {L, V8, V0, q8}: V15 is never read
+            return (self.history_offsets[1],)
+        return self.history_offsets
+
+    @property
+    def query_offsets(self) -> tuple[int, ...]:
+        """Offsets rho of the supervised queries in prefix order (q8 before q15, eq. prefix)."""
+        short, long = self.history_offsets[1], self.history_offsets[0]
+        return {"queries": (short, long), "q8_only": (short,), "q15_only": (long,)}.get(self.history_mode, ())
+
+    @property
+    def trains_flow(self) -> bool:
+        return bool(self.query_offsets) and self.flow_loss_weight > 0
+
+    # Dataset ---------------------------------------------------------------------------------------------------
+    @property
+    def observation_delta_indices(self) -> list[int] | None:
+        # LeRobot 0.6.1 applies this to every observation key; lerobot_temporalflow.dataset_history narrows it to
+        # the history camera (others stay single-frame and no unneeded video frame is decoded).
+        return self.image_observation_delta_indices
+
+    @property
+    def image_observation_delta_indices(self) -> list[int] | None:
+        """History-camera frames [-15, -8, 0] (LeRobot main reads this name for image keys)."""
+        if not self.uses_history:
+            return None
+        return [-o for o in self.history_frame_offsets] + [0]
+
+    def resolve_history_camera(self, camera_keys: list[str], source: str) -> str:
+        """Pick/validate the history camera against the cameras of `source` (a dataset or the policy features)."""
+        if self.history_camera is None:
+            if not camera_keys:
+                raise ValueError(f"history_mode={self.history_mode!r} needs a camera, but {source} has none")
+            self.history_camera = camera_keys[0]
+            logging.info("temporalflow: history_camera not set, using %s (first camera of %s)", camera_keys[0], source)
+        elif self.history_camera not in camera_keys:
+            raise ValueError(
+                f"history_camera={self.history_camera!r} is not a camera of {source}; available: {camera_keys}"
+            )
+        return self.history_camera
+
+    def validate_features(self) -> None:
+        # Flow labels are supervision, not inputs: keep them out of input_features, normalization and the state
+        # tokenizer (make_policy classifies every non-image observation.* key as STATE, feature_utils.py).
+        for key in [k for k in self.input_features if is_flow_label_key(k)]:
+            self.input_features.pop(key)
+        super().validate_features()
+        if self.uses_history:
+            cams = [k for k, ft in self.input_features.items() if ft.type is FeatureType.VISUAL]
+            cams = [k for k in cams if ".empty_camera_" not in k]
+            self.resolve_history_camera(cams, "the policy's input_features")

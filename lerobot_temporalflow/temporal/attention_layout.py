@@ -1,0 +1,103 @@
+"""The directed attention layout of TemporalFlow-VLA (paper eq. querymask, Fig. mask).
+
+One builder produces the boolean may-attend matrix for the whole sequence
+``[P_std (V0 of all cameras, L incl. pi05's state tokens); V15; V8; q8; q15; actions]``. The training forward,
+the prefix/KV-cache pass and every denoising step slice this same matrix, so the three can never disagree.
+
+Rules (row = query token, column = key token):
+- P_std (images ``V0`` and language ``L``) reads P_std only, exactly pi05's bidirectional prefix, so its hidden
+  states are bit-identical whatever the history holds.
+- ``V_rho`` (a history frame) reads its own frame only. Its final states then locate the robot at ``t-rho`` and carry
+  no information about ``t``: the motion the flow decoder needs must come through ``z_rho`` (the query), which is
+  what makes the flow loss supervise the query rather than the patch states (our choice; the paper leaves it open).
+- ``q8`` reads ``{L, V8, V0, q8}``; ``q15`` reads ``{L, V15, V8, V0, q8, q15}``: the one-way Q8 -> Q15 path.
+- Actions read P_std, q8, q15 and the action block, never ``V8``/``V15`` (eq. jointattn). In ``multi_frame`` mode
+  (Table III "Multi-frame", no queries) actions read the raw history patches instead.
+- Padding: a column that is padding is never read; a padding row reads nothing (pi05's ``pad_2d`` rule,
+  lerobot/policies/common/vla_utils.py ``make_att_2d_masks``).
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+
+import torch
+
+
+class TokenGroup(IntEnum):
+    IMAGE = 0  # V0 of every camera (current frame)
+    LANGUAGE = 1  # L: task prompt incl. pi05's discretized state
+    HISTORY_15 = 2  # V15
+    HISTORY_8 = 3  # V8
+    QUERY_8 = 4  # q8
+    QUERY_15 = 5  # q15
+    ACTION = 6  # the action-expert suffix
+
+
+GROUP_NAMES = {
+    TokenGroup.IMAGE: "V0",
+    TokenGroup.LANGUAGE: "L",
+    TokenGroup.HISTORY_15: "V15",
+    TokenGroup.HISTORY_8: "V8",
+    TokenGroup.QUERY_8: "q8",
+    TokenGroup.QUERY_15: "q15",
+    TokenGroup.ACTION: "action",
+}
+
+_G = TokenGroup
+_P_STD = {_G.IMAGE, _G.LANGUAGE}
+# may_read[row] = the set of groups that row group may attend to (eq. querymask).
+_RULES: dict[str, dict[TokenGroup, set[TokenGroup]]] = {
+    "queries": {
+        _G.IMAGE: _P_STD,
+        _G.LANGUAGE: _P_STD,
+        _G.HISTORY_15: {_G.HISTORY_15},
+        _G.HISTORY_8: {_G.HISTORY_8},
+        _G.QUERY_8: {_G.LANGUAGE, _G.HISTORY_8, _G.IMAGE, _G.QUERY_8},
+        _G.QUERY_15: {_G.LANGUAGE, _G.HISTORY_15, _G.HISTORY_8, _G.IMAGE, _G.QUERY_8, _G.QUERY_15},
+        _G.ACTION: _P_STD | {_G.QUERY_8, _G.QUERY_15, _G.ACTION},
+    },
+    "multi_frame": {
+        _G.IMAGE: _P_STD,
+        _G.LANGUAGE: _P_STD,
+        _G.HISTORY_15: {_G.HISTORY_15},
+        _G.HISTORY_8: {_G.HISTORY_8},
+        _G.ACTION: _P_STD | {_G.HISTORY_15, _G.HISTORY_8, _G.ACTION},
+    },
+}
+_RULES["none"] = {_G.IMAGE: _P_STD, _G.LANGUAGE: _P_STD, _G.ACTION: _P_STD | {_G.ACTION}}
+# Single-query ablations (Table III) keep the same rules; the absent query simply has no tokens.
+_RULES["q8_only"] = _RULES["queries"]
+_RULES["q15_only"] = _RULES["queries"]
+
+HISTORY_MODES = ("queries", "q8_only", "q15_only", "multi_frame", "none")
+
+
+def rule_matrix(mode: str) -> torch.Tensor:
+    """(G, G) bool: rule[row_group, col_group]."""
+    if mode not in _RULES:
+        raise ValueError(f"history_mode={mode!r} is not one of {HISTORY_MODES}")
+    n = len(TokenGroup)
+    rule = torch.zeros(n, n, dtype=torch.bool)
+    for row, cols in _RULES[mode].items():
+        for col in cols:
+            rule[row, col] = True
+    return rule
+
+
+def build_attention_mask(groups: torch.Tensor, pad_masks: torch.Tensor, mode: str) -> torch.Tensor:
+    """The may-attend matrix.
+
+    groups: (T,) or (B, T) long TokenGroup ids of every position (prefix then suffix).
+    pad_masks: (B, T) bool, True = real token.
+    Returns (B, T, T) bool, allowed[b, i, j] = token i may attend to token j.
+    """
+    if groups.dim() == 1:
+        groups = groups.unsqueeze(0).expand(pad_masks.shape[0], -1)
+    rule = rule_matrix(mode).to(groups.device)
+    allowed = rule[groups[:, :, None], groups[:, None, :]]  # (B, T, T)
+    return allowed & pad_masks[:, None, :] & pad_masks[:, :, None]
+
+
+def group_names(groups: torch.Tensor) -> list[str]:
+    return [GROUP_NAMES[TokenGroup(int(g))] for g in groups.tolist()]
