@@ -7,19 +7,31 @@ they arrive, so at the replan only the current frame is encoded on the critical 
 ``naive`` encodes both history frames at every replan (the paper's baseline: three encodes per replan).
 
 At an episode start the missing history is the earliest frame, marked invalid (``is_pad``) exactly as LeRobot's
-dataset clamps indices and sets ``_is_pad``. Entries no future replan can read are evicted, so memory does not grow
-with the episode. Both modes call the same ``encode`` on the same (B, C, H, W) frame, so their features, and hence
+dataset clamps indices and sets ``_is_pad`` (``LeRobotDataset._get_query_indices``). Frames older than the longest
+offset (plus ``max_lag``) are evicted, and only frames some replan can read are kept, so memory does not grow with
+the episode. Both modes call the same ``encode`` on the same (B, C, H, W) frame, so their features, and hence
 actions, are bitwise identical.
+
+Replans normally follow the chunk schedule (``select_action``: every ``n_action_steps`` steps from step 0). A
+caller with its own schedule (the policy server replans on whichever observation it picks) passes ``t`` to
+``history_at_replan`` and ``max_lag`` > 0; a history feature the worker did not precompute is then encoded on the
+critical path (counted in ``encodes_on_critical_path``), never read wrong.
 """
 
 from __future__ import annotations
 
+import logging
+import threading
 import weakref
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 
 import torch
 from torch import Tensor
+
+logger = logging.getLogger(__name__)
+
+THREAD_PREFIX = "temporalflow-history"  # tests look threads up by this name
 
 
 def _shutdown(executor: ThreadPoolExecutor) -> None:
@@ -33,27 +45,46 @@ class HistoryCache:
         offsets: tuple[int, ...],
         n_action_steps: int,
         mode: str = "async",
+        max_lag: int = 0,
     ):
         if mode not in ("async", "naive"):
             raise ValueError(f"history_cache={mode!r}: expected 'async' or 'naive'")
+        if n_action_steps < 1:
+            raise ValueError(f"n_action_steps={n_action_steps}: must be >= 1")
+        if not offsets or min(offsets) <= 0:
+            raise ValueError(f"history offsets {offsets!r}: expected positive frame offsets")
+        if max_lag < 0:
+            raise ValueError(f"max_lag={max_lag}: must be >= 0")
         self.encode = encode
-        self.offsets = tuple(offsets)  # prefix order, e.g. (15, 8)
-        self.n_action_steps = n_action_steps
+        self.offsets = tuple(int(o) for o in offsets)  # prefix order, e.g. (15, 8)
+        self.n_action_steps = int(n_action_steps)
         self.mode = mode
+        # How many steps a replan may lag behind the latest observation (0: replans at the latest step only).
+        self.max_lag = int(max_lag)
         self._executor: ThreadPoolExecutor | None = None
         self._finalizer = None
+        self._stream = None  # the worker's CUDA stream, created with the first CUDA frame
+        # observe / history_at_replan may come from different threads (the policy server's gRPC handlers).
+        self._lock = threading.RLock()
         self.reset()
 
     # State ---------------------------------------------------------------------------------------------------
     def reset(self) -> None:
         """Forget the episode (and stop the worker; a new one starts lazily)."""
+        with self._lock:
+            self._reset()
+
+    def _reset(self) -> None:
         self.close()
         self.step = 0  # index of the next observation
         self.batch_size: int | None = None
-        self.next_replan = 0
+        self.next_replan = 0  # the schedule's next replan step (select_action replans at 0, n, 2n, ...)
         self.frames: dict[int, Tensor] = {}
         self.features: dict[int, Future | Tensor] = {}
+        # Worker exceptions, shared with the done-callbacks (which must not reference self: see _submit).
+        self._errors: list[BaseException] = []
         self.encodes_on_critical_path = 0  # history encodes done synchronously at a replan (for tests/benchmarks)
+        self.encodes_in_worker = 0  # encodes submitted to the worker
 
     def close(self) -> None:
         if self._finalizer is not None:
@@ -62,33 +93,60 @@ class HistoryCache:
 
     def _worker(self) -> ThreadPoolExecutor:
         if self._executor is None:
-            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="temporalflow-history")
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=THREAD_PREFIX)
             # No thread outlives the cache: garbage collection of the cache shuts the worker down too.
             self._finalizer = weakref.finalize(self, _shutdown, self._executor)
         return self._executor
 
+    @property
+    def num_entries(self) -> int:
+        """Frames + features held (bounded independently of the episode length)."""
+        return len(self.frames) + len(self.features)
+
     # Which steps are needed ----------------------------------------------------------------------------------
     def source_step(self, t: int, rho: int) -> tuple[int, bool]:
-        """Frame step read for offset rho at replan t, and whether it is padding (before the episode start)."""
+        """Frame step read for offset rho at replan t, and whether it is padding (before the episode start).
+
+        LeRobotDataset clamps t - rho to the episode's first frame and flags it ``_is_pad``."""
         return (t - rho, False) if t - rho >= 0 else (0, True)
 
-    def _needed_by_future_replans(self, horizon: int) -> set[int]:
-        """Steps read by replans next_replan, next_replan + n, ... up to `horizon` steps after the current one."""
+    def _scheduled_needs(self) -> set[int]:
+        """Steps the scheduled replans next_replan, next_replan + n, ... can read, up to the last replan that can
+        read a frame already observed (replan r reads frames >= r - max(offsets))."""
         needed, r = set(), self.next_replan
-        while r <= self.step + horizon:
+        while r - max(self.offsets) <= self.step - 1:
             needed.update(self.source_step(r, rho)[0] for rho in self.offsets)
             r += self.n_action_steps
         return needed
 
+    def _oldest_readable(self) -> int:
+        """No replan, on schedule or lagging by up to max_lag, reads a frame older than this."""
+        return self.step - 1 - self.max_lag - max(self.offsets)
+
     def _evict(self) -> None:
-        keep = self._needed_by_future_replans(max(self.offsets) + self.n_action_steps)
+        oldest = self._oldest_readable()
+        needed = self._scheduled_needs()
         for store in (self.frames, self.features):
-            for s in [s for s in store if s not in keep]:
-                del store[s]
+            for s in list(store):
+                # (a padded source reads frame 0 only while oldest <= 0, so s >= oldest covers it)
+                if s < oldest or (self.max_lag == 0 and s not in needed):
+                    del store[s]
+
+    def _raise_worker_error(self) -> None:
+        if self._errors:
+            err = self._errors[0]
+            raise RuntimeError(f"the history-cache worker failed while encoding a history frame: {err!r}") from err
 
     # API -----------------------------------------------------------------------------------------------------
     def observe(self, frame: Tensor) -> int:
         """Record the history camera's preprocessed frame (B, C, H, W) of the current control step; returns its step."""
+        with self._lock:
+            return self._observe(frame)
+
+    def _observe(self, frame: Tensor) -> int:
+        self._raise_worker_error()
+        if frame.dim() != 4:
+            raise ValueError(f"history cache: expected one (B, C, H, W) frame per step, got {tuple(frame.shape)}")
         if self.batch_size is None:
             self.batch_size = frame.shape[0]
         elif frame.shape[0] != self.batch_size:
@@ -99,62 +157,103 @@ class HistoryCache:
         s = self.step
         self.frames[s] = frame
         self.step += 1
-        if self.mode == "async" and s in self._needed_by_future_replans(max(self.offsets) + self.n_action_steps):
+        # Precompute only for a replan after this step (eq. cachewrite); a frame a replan reads at its own step
+        # (the episode start: every source is frame 0) is encoded there, as the paper's cache is bypassed until
+        # both history entries exist.
+        if self.mode == "async" and any(
+            s in {self.source_step(r, rho)[0] for rho in self.offsets} for r in self._scheduled_replans_after(s)
+        ):
             self.features[s] = self._submit(frame)
         self._evict()
         return s
 
+    def _scheduled_replans_after(self, s: int) -> range:
+        """Scheduled replans r > s that may read frame s (r <= s + max offset, or any early replan for frame 0)."""
+        first = self.next_replan
+        if first <= s:
+            first += ((s - first) // self.n_action_steps + 1) * self.n_action_steps
+        return range(first, s + max(self.offsets) + 1, self.n_action_steps)
+
     def _submit(self, frame: Tensor) -> Future:
-        stream = torch.cuda.Stream(device=frame.device) if frame.is_cuda else None
-        ready = torch.cuda.Event() if frame.is_cuda else None
-        if frame.is_cuda:  # the worker's stream must see the frame the caller's stream produced
-            stream.wait_stream(torch.cuda.current_stream(frame.device))
+        # The closure holds encode and the frame, never self: a running encode must not keep the cache alive
+        # (the cache's finalizer would then run on the worker thread and try to join it).
+        encode, errors = self.encode, self._errors
+        stream = ready = None
+        if frame.is_cuda:
+            if self._stream is None:
+                self._stream = torch.cuda.Stream(device=frame.device)
+            stream, ready = self._stream, torch.cuda.Event()
+            stream.wait_stream(torch.cuda.current_stream(frame.device))  # the frame is produced on the caller's
+            frame.record_stream(stream)  # the allocator must not reuse the frame while the worker reads it
 
         def run() -> Tensor:
             with torch.no_grad():
                 if stream is None:
-                    return self.encode(frame)
+                    return encode(frame)
                 with torch.cuda.stream(stream):
-                    out = self.encode(frame)
+                    out = encode(frame)
                     ready.record(stream)
                 return out
 
+        def on_done(f: Future) -> None:
+            if not f.cancelled() and f.exception() is not None:
+                errors.append(f.exception())
+
         future = self._worker().submit(run)
         future.cuda_ready = ready  # type: ignore[attr-defined]
+        future.add_done_callback(on_done)
+        self.encodes_in_worker += 1
         return future
 
     def _feature(self, s: int) -> Tensor:
         entry = self.features.get(s)
         if isinstance(entry, Future):
-            out = entry.result()  # re-raises a worker exception here, in the caller
+            try:
+                out = entry.result()  # re-raises a worker exception here, in the caller
+            except Exception as err:
+                raise RuntimeError(f"the history-cache worker failed while encoding step {s}: {err!r}") from err
             if entry.cuda_ready is not None:  # type: ignore[attr-defined]
                 torch.cuda.current_stream(out.device).wait_event(entry.cuda_ready)  # type: ignore[attr-defined]
+                out.record_stream(torch.cuda.current_stream(out.device))
             self.features[s] = out
             return out
         if entry is not None:
             return entry
+        out = self._encode_now(s)
+        self.features[s] = out  # a later replan may read it too (frame 0 at the episode start)
+        return out
+
+    def _encode_now(self, s: int) -> Tensor:
         if s not in self.frames:
-            raise RuntimeError(f"history frame of step {s} was evicted or never observed (current step {self.step})")
+            raise RuntimeError(
+                f"history frame of step {s} was evicted or never observed (latest step {self.step - 1}, "
+                f"max_lag={self.max_lag}): a replan may lag the latest observation by at most max_lag steps"
+            )
         self.encodes_on_critical_path += 1
         with torch.no_grad():
             return self.encode(self.frames[s])
 
-    def history_at_replan(self) -> tuple[Tensor, Tensor, list[int]]:
-        """Features (B, H, N, D), is_pad (B, H) and source steps for a replan at the latest observed step."""
+    def history_at_replan(self, t: int | None = None) -> tuple[Tensor, Tensor, list[int]]:
+        """Features (B, H, N, D), is_pad (B, H) and source steps for a replan at step t (default: the latest)."""
+        with self._lock:
+            return self._history_at_replan(t)
+
+    def _history_at_replan(self, t: int | None) -> tuple[Tensor, Tensor, list[int]]:
+        self._raise_worker_error()
         if self.step == 0:
             raise RuntimeError("history_at_replan() before any observation")
-        t = self.step - 1
+        latest = self.step - 1
+        t = latest if t is None else int(t)
+        if not latest - self.max_lag <= t <= latest:
+            raise ValueError(
+                f"replan at step {t}: the cache holds steps up to {latest} and allows a lag of max_lag={self.max_lag}"
+            )
         sources = [self.source_step(t, rho) for rho in self.offsets]
         if self.mode == "naive":
             feats = [self._encode_now(s) for s, _ in sources]
         else:
             feats = [self._feature(s) for s, _ in sources]
-        self.next_replan = t + self.n_action_steps
+        self.next_replan = max(self.next_replan, t + self.n_action_steps)
         self._evict()
         is_pad = torch.tensor([[pad for _, pad in sources]], device=feats[0].device).expand(self.batch_size, -1)
-        return torch.stack(feats, dim=1), is_pad, [s for s, _ in sources]  # (B, H, N, D)
-
-    def _encode_now(self, s: int) -> Tensor:
-        self.encodes_on_critical_path += 1
-        with torch.no_grad():
-            return self.encode(self.frames[s])
+        return torch.stack(feats, dim=1), is_pad, [s for s, _ in sources]  # H x (B, N, D) -> (B, H, N, D)
