@@ -1,0 +1,95 @@
+"""Attach the sidecar's labels to a LeRobotDataset's frames by global `index` (memory-mapped, no dataset copy), under
+the keys the policy consumes (constants.flow_key / flow_mask_key)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lerobot_temporalflow.constants import flow_key, flow_label_features, flow_mask_key
+from lerobot_temporalflow.data.label_store import LabelStore, StaleLabelsError, find_label_store
+
+__all__ = ["FlowLabelDataset", "StaleLabelsError", "attach_flow_labels", "find_label_store", "materialize_flow_labels"]
+
+
+class FlowLabelDataset(torch.utils.data.Dataset):
+    """A LeRobotDataset whose items also carry observation.temporal_flow.{rho} (16,16,2) float32 and
+    observation.temporal_flow.{rho}_mask (16,16) float32 (1.0 = valid). Every other attribute is the dataset's."""
+
+    def __init__(self, dataset, store: LabelStore | None = None, embodiment=None, check: bool = True):
+        self.dataset = dataset
+        root = Path(dataset.root)
+        self.store = store or find_label_store(root)
+        if self.store is None:
+            raise FileNotFoundError(
+                f"dataset {getattr(dataset, 'repo_id', root)} at {root} has no flow-label sidecar "
+                f"({root}/temporal_flow/manifest.json); run `lerobot-temporalflow-label {root} <embodiment.yaml>`"
+            )
+        if check:
+            ehash = None
+            if embodiment is not None:
+                from lerobot_temporalflow.data.embodiment import Embodiment
+
+                emb = embodiment if isinstance(embodiment, Embodiment) else Embodiment.load(embodiment)
+                ehash = emb.hash()
+            self.store.check_fresh(root, ehash)
+        n = getattr(dataset.meta, "total_frames", None)
+        if n is not None and n != self.store.num_frames:
+            raise StaleLabelsError(f"{self.store.dir}: labels for {self.store.num_frames} frames, dataset has {n}")
+        self.intervals = self.store.intervals
+        self.label_features = flow_label_features(self.intervals)
+        self._arrays = None  # opened lazily: each DataLoader worker maps the files itself
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_arrays"] = None
+        return state
+
+    def __getattr__(self, name):
+        if name.startswith("__") or name in ("dataset", "_arrays", "store"):
+            raise AttributeError(name)
+        return getattr(self.dataset, name)
+
+    def __len__(self):
+        return len(self.dataset)
+
+    def labels(self, index: int) -> dict[str, torch.Tensor]:
+        if self._arrays is None:
+            self._arrays = self.store.arrays(mmap=True)
+        a = self._arrays
+        out = {}
+        for r in self.intervals:
+            out[flow_key(r)] = torch.from_numpy(np.array(a[f"flow_{r}"][index], dtype=np.float32))
+            out[flow_mask_key(r)] = torch.from_numpy(a[f"mask_{r}"][index].astype(np.float32))
+        return out
+
+    def __getitem__(self, idx):
+        item = self.dataset[idx]
+        item.update(self.labels(int(item["index"])))
+        return item
+
+    def __repr__(self):
+        return f"FlowLabelDataset(intervals={self.intervals}, dataset={self.dataset!r})"
+
+
+def attach_flow_labels(dataset, embodiment=None) -> FlowLabelDataset:
+    """Wrap a LeRobotDataset with its sidecar labels; raises FileNotFoundError if it has none, StaleLabelsError if
+    the dataset (or the given embodiment) changed since labelling."""
+    return FlowLabelDataset(dataset, embodiment=embodiment)
+
+
+def materialize_flow_labels(dataset, output_dir, repo_id: str | None = None):
+    """Write the labels into a new dataset as ordinary features with LeRobot's `add_features` (copies the dataset,
+    videos included; stats for the new keys are not computed, so the normalizer leaves them untouched)."""
+    from lerobot.datasets.dataset_tools import add_features
+
+    wrapped = dataset if isinstance(dataset, FlowLabelDataset) else FlowLabelDataset(dataset)
+    arrays = wrapped.store.arrays(mmap=True)
+    feats = {}
+    for r in wrapped.intervals:
+        spec = wrapped.label_features
+        feats[flow_key(r)] = (np.asarray(arrays[f"flow_{r}"], dtype=np.float32), dict(spec[flow_key(r)]))
+        feats[flow_mask_key(r)] = (np.asarray(arrays[f"mask_{r}"], dtype=np.float32), dict(spec[flow_mask_key(r)]))
+    return add_features(wrapped.dataset, feats, output_dir=output_dir, repo_id=repo_id)

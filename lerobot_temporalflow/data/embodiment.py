@@ -1,0 +1,307 @@
+"""Embodiment files (configs/embodiments/*.yaml): which robot, how dataset columns become its joint vector, which
+camera the labels align with and how that camera is calibrated. Validated on load; errors name the file and field."""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from lerobot_temporalflow.flow.camera import Camera, check_intrinsics, check_rigid, fovy_intrinsics
+from lerobot_temporalflow.flow.labels import LabelParams
+from lerobot_temporalflow.flow.policy_plane import IMAGE_OPS, ImageTransform
+from lerobot_temporalflow.flow.robot import RobotModel
+
+ROBOT_SOURCES = ("urdf", "mjcf", "robosuite")
+
+
+class EmbodimentError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class JointSource:
+    """q[joint] = scale * dataset[key][..., index] + offset (or a constant `value`)."""
+
+    key: str | None = None
+    index: int | None = None
+    name: str | None = None  # element name in the feature's `names`, instead of index
+    scale: float = 1.0
+    offset: float = 0.0
+    value: float | None = None
+
+
+@dataclass
+class Embodiment:
+    path: Path
+    name: str
+    robot_spec: dict
+    joints: dict[str, JointSource]
+    camera_key: str
+    width: int
+    height: int
+    K: np.ndarray
+    T_cam_from_base: np.ndarray | None
+    extrinsics_key: str | None
+    image_ops: tuple[str, ...]
+    params: LabelParams
+    raw: dict = field(repr=False, default_factory=dict)
+    _robot: RobotModel | None = field(default=None, repr=False)
+
+    # --------------------------------------------------------------------------------------------------- loading
+    @classmethod
+    def load(cls, path) -> "Embodiment":
+        path = Path(path)
+        if not path.is_file():
+            raise EmbodimentError(f"embodiment file {path} does not exist")
+        try:
+            raw = yaml.safe_load(path.read_text())
+        except yaml.YAMLError as e:
+            raise EmbodimentError(f"{path}: not valid YAML: {e}") from e
+        return cls.from_dict(raw, path)
+
+    @classmethod
+    def from_dict(cls, raw: dict, path: Path) -> "Embodiment":
+        def err(fieldname, msg):
+            return EmbodimentError(f"{path}: field `{fieldname}`: {msg}")
+
+        if not isinstance(raw, dict):
+            raise EmbodimentError(f"{path}: expected a mapping at top level")
+        unknown = set(raw) - {"name", "robot", "joints", "camera", "labels", "notes"}
+        if unknown:
+            raise err(sorted(unknown)[0], "unknown field; allowed: name, robot, joints, camera, labels, notes")
+        robot = raw.get("robot")
+        if not isinstance(robot, dict) or len(set(robot) & set(ROBOT_SOURCES)) != 1:
+            raise err("robot", f"needs exactly one of {ROBOT_SOURCES}")
+
+        joints_raw = raw.get("joints")
+        if not isinstance(joints_raw, dict) or not joints_raw:
+            raise err("joints", "expected a mapping robot joint name -> {key, index | name, scale, offset} or {value}")
+        joints = {}
+        for jn, spec in joints_raw.items():
+            if not isinstance(spec, dict):
+                raise err(f"joints.{jn}", "expected a mapping")
+            bad = set(spec) - {"key", "index", "name", "scale", "offset", "value"}
+            if bad:
+                raise err(f"joints.{jn}.{sorted(bad)[0]}", "unknown field")
+            if "value" in spec:
+                joints[jn] = JointSource(value=float(spec["value"]))
+                continue
+            if "key" not in spec or (("index" in spec) == ("name" in spec)):
+                raise err(f"joints.{jn}", "needs `key` and exactly one of `index` / `name` (or a constant `value`)")
+            joints[jn] = JointSource(
+                key=str(spec["key"]),
+                index=int(spec["index"]) if "index" in spec else None,
+                name=str(spec["name"]) if "name" in spec else None,
+                scale=float(spec.get("scale", 1.0)),
+                offset=float(spec.get("offset", 0.0)),
+            )
+
+        cam = raw.get("camera")
+        if not isinstance(cam, dict):
+            raise err("camera", "expected a mapping with key, width, height, K | fovy_deg, T_cam_from_base | extrinsics_key")
+        for k in ("key", "width", "height"):
+            if k not in cam:
+                raise err(f"camera.{k}", "missing")
+        W, H = cam["width"], cam["height"]
+        if not (isinstance(W, int) and isinstance(H, int) and W > 0 and H > 0):
+            raise err("camera.width/height", f"positive integers expected, got {W!r} x {H!r}")
+        if ("K" in cam) == ("fovy_deg" in cam):
+            raise err("camera", "needs exactly one of `K` (3x3) or `fovy_deg`")
+        try:
+            if "K" in cam:
+                K = check_intrinsics(np.asarray(cam["K"], dtype=np.float64), f"{path}: field `camera.K`")
+            else:
+                fovy = float(cam["fovy_deg"])
+                if not 0 < fovy < 180:
+                    raise err("camera.fovy_deg", f"must be in (0, 180), got {fovy}")
+                K = fovy_intrinsics(fovy, W, H)
+        except EmbodimentError:
+            raise
+        except (ValueError, TypeError) as e:
+            raise EmbodimentError(str(e)) from e
+        if ("T_cam_from_base" in cam) == ("extrinsics_key" in cam):
+            raise err("camera", "needs exactly one of `T_cam_from_base` (4x4, OpenCV axes) or `extrinsics_key`")
+        T = None
+        if "T_cam_from_base" in cam:
+            try:
+                T = check_rigid(np.asarray(cam["T_cam_from_base"], dtype=np.float64), f"{path}: field `camera.T_cam_from_base`")
+            except (ValueError, TypeError) as e:
+                raise EmbodimentError(str(e)) from e
+            if T.shape != (4, 4):
+                raise err("camera.T_cam_from_base", f"expected 4x4, got {T.shape}")
+        ops = tuple(cam.get("image_ops", ()) or ())
+        for op in ops:
+            if op not in IMAGE_OPS:
+                raise err("camera.image_ops", f"unknown op {op!r}; allowed: {', '.join(IMAGE_OPS)}")
+        lab = raw.get("labels", {}) or {}
+        bad = set(lab) - {"max_residual_m", "min_coverage", "cull"}
+        if bad:
+            raise err(f"labels.{sorted(bad)[0]}", "unknown field; allowed: max_residual_m, min_coverage, cull")
+        try:
+            params = LabelParams(**lab)
+        except ValueError as e:
+            raise err("labels", str(e)) from e
+        return cls(
+            path=path,
+            name=str(raw.get("name", path.stem)),
+            robot_spec=robot,
+            joints=joints,
+            camera_key=str(cam["key"]),
+            width=W,
+            height=H,
+            K=K,
+            T_cam_from_base=T,
+            extrinsics_key=cam.get("extrinsics_key"),
+            image_ops=ops,
+            params=params,
+            raw=raw,
+        )
+
+    # --------------------------------------------------------------------------------------------------- robot
+    def resolve_path(self, p: str) -> Path:
+        """`pkg://module/rel/path` -> inside an installed package; relative paths are relative to the YAML file."""
+        if p.startswith("pkg://"):
+            mod, _, rel = p[len("pkg://") :].partition("/")
+            spec = importlib.util.find_spec(mod)
+            if spec is None or not spec.submodule_search_locations:
+                raise EmbodimentError(f"{self.path}: field `robot`: package {mod!r} is not installed (from {p!r})")
+            return Path(list(spec.submodule_search_locations)[0]) / rel
+        q = Path(p).expanduser()
+        return q if q.is_absolute() else (self.path.parent / q)
+
+    @property
+    def robot(self) -> RobotModel:
+        if self._robot is None:
+            self._robot = self._load_robot()
+            self._check_joints(self._robot)
+        return self._robot
+
+    def _load_robot(self) -> RobotModel:
+        r = self.robot_spec
+        if "urdf" in r:
+            pkgs = {k: str(self.resolve_path(v)) for k, v in (r.get("package_dirs") or {}).items()}
+            return RobotModel.from_urdf(self.resolve_path(r["urdf"]), package_dirs=pkgs)
+        if "mjcf" in r:
+            return RobotModel.from_mjcf(
+                self.resolve_path(r["mjcf"]), base_body=r.get("base_body"), visual_groups=tuple(r.get("visual_groups", [1]))
+            )
+        spec = r["robosuite"] or {}
+        return RobotModel.from_robosuite(spec.get("robot", "Panda"), spec.get("gripper", "PandaGripper"), spec.get("idn", 0))
+
+    def _check_joints(self, robot: RobotModel):
+        extra = [j for j in self.joints if j not in robot.joint_names]
+        if extra:
+            raise EmbodimentError(
+                f"{self.path}: field `joints.{extra[0]}`: the robot ({robot.source}) has no joint {extra[0]!r}; "
+                f"its joints are {robot.joint_names}"
+            )
+        missing = [j for j in robot.joint_names if j not in self.joints]
+        if missing:
+            raise EmbodimentError(
+                f"{self.path}: field `joints`: robot joints {missing} are not mapped (dof mismatch: the robot has "
+                f"{robot.dof} joints {robot.joint_names}); map each or give it a constant `value`"
+            )
+
+    # --------------------------------------------------------------------------------------------------- dataset
+    def source_keys(self) -> list[str]:
+        keys = sorted({s.key for s in self.joints.values() if s.key is not None})
+        if self.extrinsics_key:
+            keys.append(self.extrinsics_key)
+        return keys
+
+    def check_dataset_features(self, features: dict, where: str):
+        """Fail early if the dataset lacks a column or the camera, or indices/names do not fit."""
+        if self.camera_key not in features:
+            cams = [k for k, v in features.items() if v.get("dtype") in ("video", "image")]
+            raise EmbodimentError(
+                f"{self.path}: field `camera.key`: {self.camera_key!r} is not a feature of {where}; cameras there: {cams}"
+            )
+        ft = features[self.camera_key]
+        shape, names = list(ft.get("shape", [])), ft.get("names") or []
+        if len(shape) == 3:
+            hw = (shape[names.index("height")], shape[names.index("width")]) if "height" in names else tuple(shape[:2])
+            if tuple(hw) != (self.height, self.width):
+                raise EmbodimentError(
+                    f"{self.path}: field `camera.width/height`: {self.width}x{self.height}, but {where} stores "
+                    f"{self.camera_key} at {hw[1]}x{hw[0]} (the intrinsics must be for the stored image)"
+                )
+        for jn, s in self.joints.items():
+            if s.key is None:
+                continue
+            if s.key not in features:
+                raise EmbodimentError(f"{self.path}: field `joints.{jn}.key`: {s.key!r} is not a feature of {where}")
+            dim = int(np.prod(features[s.key].get("shape", [1])))
+            if s.name is not None:
+                fnames = features[s.key].get("names") or []
+                if isinstance(fnames, dict):
+                    fnames = next(iter(fnames.values()), [])
+                if s.name not in fnames:
+                    raise EmbodimentError(
+                        f"{self.path}: field `joints.{jn}.name`: {s.name!r} is not among {s.key}'s names {fnames}"
+                    )
+            elif not 0 <= s.index < dim:
+                raise EmbodimentError(
+                    f"{self.path}: field `joints.{jn}.index`: {s.index} is out of range for {s.key} of size {dim}"
+                )
+        if self.extrinsics_key and self.extrinsics_key not in features:
+            raise EmbodimentError(f"{self.path}: field `camera.extrinsics_key`: {self.extrinsics_key!r} not in {where}")
+
+    def joint_positions(self, columns: dict[str, np.ndarray], features: dict) -> np.ndarray:
+        """Dataset columns {key: (N, d)} -> (N, dof) in robot.joint_names order."""
+        n = len(next(iter(columns.values())))
+        q = np.empty((n, self.robot.dof))
+        for c, jn in enumerate(self.robot.joint_names):
+            s = self.joints[jn]
+            if s.value is not None:
+                q[:, c] = s.value
+                continue
+            idx = s.index
+            if s.name is not None:
+                fnames = features[s.key].get("names") or []
+                if isinstance(fnames, dict):
+                    fnames = next(iter(fnames.values()), [])
+                idx = list(fnames).index(s.name)
+            col = np.asarray(columns[s.key], dtype=np.float64).reshape(n, -1)
+            q[:, c] = s.scale * col[:, idx] + s.offset
+        return q
+
+    def camera(self, extrinsics: np.ndarray | None = None, first_index: int = 0) -> Camera:
+        """The calibrated camera; per-frame extrinsics come as (N, 16) row-major base->camera (OpenCV axes)."""
+        if self.extrinsics_key:
+            if extrinsics is None:
+                raise EmbodimentError(f"{self.path}: camera extrinsics come from column {self.extrinsics_key!r}")
+            T = np.asarray(extrinsics, dtype=np.float64).reshape(-1, 4, 4)
+            try:
+                check_rigid(T, f"column {self.extrinsics_key!r}")
+            except ValueError as e:  # the frame in the message is local to this episode: say which global frame
+                raise EmbodimentError(f"{e} (episode frames start at global index {first_index})") from e
+        else:
+            T = self.T_cam_from_base
+        return Camera(self.K, self.width, self.height, T, ImageTransform(self.image_ops))
+
+    # --------------------------------------------------------------------------------------------------- hashing
+    def config_dict(self) -> dict:
+        return {
+            "robot": self.robot_spec,
+            "joints": {k: vars(v) for k, v in sorted(self.joints.items())},
+            "camera_key": self.camera_key,
+            "width": self.width,
+            "height": self.height,
+            "K": self.K.tolist(),
+            "T_cam_from_base": None if self.T_cam_from_base is None else self.T_cam_from_base.tolist(),
+            "extrinsics_key": self.extrinsics_key,
+            "image_ops": list(self.image_ops),
+            "labels": vars(self.params),
+        }
+
+    def hash(self) -> str:
+        """Config (canonical JSON, not the YAML text: comments do not matter) + robot geometry/kinematics."""
+        h = hashlib.sha256(json.dumps(self.config_dict(), sort_keys=True).encode())
+        h.update(self.robot.fingerprint().encode())
+        return h.hexdigest()
