@@ -96,7 +96,7 @@ def make_tiny_pi05_policy(ds_meta, seed=0):
     history_mode=none (which adds no parameter) and then re-classed to PI05Pytorch: every method that runs is pi05's.
     """
     from lerobot.configs.types import FeatureType
-    from lerobot.datasets.feature_utils import dataset_to_policy_features
+    from lerobot.utils.feature_utils import dataset_to_policy_features
     from lerobot.policies.pi05.configuration_pi05 import PI05Config
     from lerobot.policies.pi05.modeling_pi05 import PI05Policy, PI05Pytorch
     from lerobot.policies.pretrained import PreTrainedPolicy

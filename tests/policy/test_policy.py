@@ -1,0 +1,255 @@
+"""TemporalFlowPolicy end to end on the tiny preset: losses, invariances, pi05 parity, checkpoints, hub."""
+
+import json
+import logging
+
+import pytest
+import torch
+
+from lerobot_temporalflow import TemporalFlowPolicy
+from lerobot_temporalflow.temporal import TokenGroup
+from tests.policy.tiny import HEAD, make_dataset, make_policy_and_processors, make_tiny_pi05_policy, training_batch
+
+
+@pytest.fixture(scope="module")
+def policy_bundle(tiny_dataset):
+    policy, pre, post = make_policy_and_processors(tiny_dataset.meta)
+    batch = pre(training_batch(tiny_dataset, policy.config))
+    return policy, pre, post, batch
+
+
+@pytest.fixture(scope="module")
+def raw_batch(tiny_dataset, policy_bundle):
+    return training_batch(tiny_dataset, policy_bundle[0].config)
+
+
+def test_labels_are_not_policy_inputs(policy_bundle):
+    policy, pre, _, _ = policy_bundle
+    assert not any("temporal_flow" in k for k in policy.config.input_features)
+    norm = next(s for s in pre.steps if type(s).__name__ == "NormalizerProcessorStep")
+    assert not any("temporal_flow" in k for k in norm.features)
+
+
+def test_forward_reports_each_loss_and_valid_fraction(policy_bundle):
+    policy, _, _, batch = policy_bundle
+    torch.manual_seed(0)
+    loss, info = policy.forward(batch)
+    assert set(info) >= {"loss", "action_loss", "flow_loss_8", "flow_loss_15", "flow_loss", "flow_valid_fraction"}
+    assert torch.isfinite(loss)
+    assert info["flow_loss"] == pytest.approx((info["flow_loss_8"] + info["flow_loss_15"]) / 2, rel=1e-5)
+    assert info["loss"] == pytest.approx(info["action_loss"] + policy.config.flow_loss_weight * info["flow_loss"], rel=1e-5)
+    # valid fraction = label masks with padded source frames removed (frame 3: both padded; frame 12: t-15 padded)
+    pad = batch[f"{HEAD}_is_pad"][:, :2]
+    m15 = batch["observation.temporal_flow.15_mask"].flatten(1) * (~pad[:, 0])[:, None]
+    m8 = batch["observation.temporal_flow.8_mask"].flatten(1) * (~pad[:, 1])[:, None]
+    assert info["flow_valid_fraction"] == pytest.approx(((m15.sum() + m8.sum()) / (2 * m8.numel())).item())
+    per_sample, _ = policy.forward(batch, reduction="none")
+    assert per_sample.shape == (4,)
+
+
+def test_flow_loss_weight_zero_trains_without_labels(tmp_path):
+    ds = make_dataset(tmp_path / "nolabels", episodes=1, length=20, with_labels=False)
+    policy, pre, _ = make_policy_and_processors(ds.meta, flow_loss_weight=0.0)
+    loss, info = policy.forward(pre(training_batch(ds, policy.config, indices=(2, 18))))
+    assert torch.isfinite(loss) and "flow_loss" not in info
+
+
+def test_flow_loss_without_labels_is_a_startup_error(tmp_path):
+    ds = make_dataset(tmp_path / "nolabels", episodes=1, length=20, with_labels=False)
+    with pytest.raises(ValueError, match="needs temporal-flow labels"):
+        make_policy_and_processors(ds.meta)
+
+
+def test_attention_layout_is_the_one_forward_uses(policy_bundle):
+    policy, _, _, batch = policy_bundle
+    groups, allowed = policy.attention_layout(batch)
+    n_lang = batch["observation.language.tokens"].shape[1]
+    assert groups.count("V0") == 2 * 256 and groups.count("L") == n_lang
+    assert groups.count("V15") == groups.count("V8") == 256 and groups.count("q8") == groups.count("q15") == 1
+    assert groups.count("action") == policy.config.chunk_size and allowed.shape == (4, len(groups), len(groups))
+    g = torch.tensor([["V0", "L", "V15", "V8", "q8", "q15", "action"].index(x) for x in groups])
+    act, hist = g == TokenGroup.ACTION, (g == TokenGroup.HISTORY_8) | (g == TokenGroup.HISTORY_15)
+    assert not allowed[:, act][:, :, hist].any()
+    assert allowed[:, act][:, :, g == TokenGroup.QUERY_15].all()
+    lang_pad = ~batch["observation.language.attention_mask"].bool()  # padded language tokens are never read
+    lang_cols = (g == TokenGroup.LANGUAGE).nonzero().squeeze(-1)
+    assert not allowed[:, :, lang_cols][lang_pad[:, None, :].expand(-1, len(groups), -1)].any()
+
+
+def _perturb_history(batch):
+    other = dict(batch)
+    frames = batch[HEAD].clone()
+    frames[:, :2] = torch.rand_like(frames[:, :2])
+    other[HEAD] = frames
+    return other
+
+
+def test_p_std_hidden_states_are_bit_identical_whatever_the_history(policy_bundle):
+    policy, _, _, batch = policy_bundle
+    policy.eval()
+    outs = []
+    for b in (batch, _perturb_history(batch)):
+        images, img_masks, tokens, masks, history = policy._model_inputs(b)
+        prefix_out, _, _, groups = policy.model.encode_prefix(images, img_masks, tokens, masks, history)
+        outs.append((prefix_out, groups))
+    p_std = outs[0][1] <= TokenGroup.LANGUAGE
+    n_img = int((outs[0][1] == TokenGroup.IMAGE).sum())
+    real = torch.cat([torch.ones(4, n_img, dtype=torch.bool), batch["observation.language.attention_mask"].bool()], 1)
+    # every real P_std token (padding rows read nothing and are never read, so their values are meaningless)
+    assert torch.equal(outs[0][0][:, p_std][real], outs[1][0][:, p_std][real])
+    q = outs[0][1] == TokenGroup.QUERY_15
+    assert not torch.equal(outs[0][0][:, q], outs[1][0][:, q])  # ...while the queries do see the history
+
+
+def test_history_reaches_actions_only_in_history_modes(policy_bundle):
+    policy, _, _, batch = policy_bundle
+    noise = torch.randn(4, policy.config.chunk_size, policy.config.max_action_dim)
+    a = policy._predict_chunk(batch, noise=noise)
+    b = policy._predict_chunk(_perturb_history(batch), noise=noise)
+    assert a.shape == (4, 16, 6) and not torch.equal(a, b)
+
+
+def test_decoders_have_no_shared_parameters_and_do_not_run_at_inference(policy_bundle):
+    policy, _, _, batch = policy_bundle
+    d8, d15 = policy.model.temporal.decoders["flow_8"], policy.model.temporal.decoders["flow_15"]
+    assert not {id(p) for p in d8.parameters()} & {id(p) for p in d15.parameters()}
+    calls = []
+    hook = d8.register_forward_hook(lambda *a: calls.append(1))
+    policy._predict_chunk(batch)
+    hook.remove()
+    assert calls == []
+
+
+def test_every_new_parameter_lives_in_self_model(policy_bundle):
+    policy, _, _, _ = policy_bundle
+    names = [n for n, _ in policy.named_parameters()]
+    assert all(n.startswith("model.") for n in names)
+    assert any(n.startswith("model.temporal.") for n in names)
+
+
+def test_warm_start_from_pi05_checkpoint_matches_pi05_actions(tiny_dataset, tmp_path, caplog):
+    source = make_tiny_pi05_policy(tiny_dataset.meta, seed=1)
+    source.save_pretrained(tmp_path / "pi05")
+    assert json.loads((tmp_path / "pi05" / "config.json").read_text())["type"] == "pi05"
+
+    policy, pre, _ = make_policy_and_processors(tiny_dataset.meta, history_mode="none",
+                                                init_from_pi05=str(tmp_path / "pi05"))
+    batch = pre(training_batch(tiny_dataset, policy.config))
+    for k, v in source.state_dict().items():
+        assert torch.equal(policy.state_dict()[k], v), k
+    noise = torch.randn(4, 16, 32)
+    images, img_masks = source._preprocess_images(batch)
+    tokens, masks = batch["observation.language.tokens"], batch["observation.language.attention_mask"]
+    expected = source.model.sample_actions(images, img_masks, tokens, masks, noise=noise)  # pi05's own code
+    ours = policy.model.sample_actions(images, img_masks, tokens, masks, noise=noise)
+    assert (ours - expected).abs().max().item() <= 1e-6
+
+    with caplog.at_level(logging.INFO, logger="lerobot_temporalflow.modeling_temporalflow"):
+        full, _, _ = make_policy_and_processors(tiny_dataset.meta, init_from_pi05=str(tmp_path / "pi05"))
+    assert "new temporal parameters start fresh" in caplog.text and "model.temporal.tokens.queries" in caplog.text
+    assert torch.equal(full.state_dict()["model.action_in_proj.weight"], source.state_dict()["model.action_in_proj.weight"])
+
+
+def test_warm_start_mismatch_is_an_error(tiny_dataset, tmp_path):
+    source = make_tiny_pi05_policy(tiny_dataset.meta)
+    state = source.state_dict()
+    state.pop("model.action_out_proj.bias")
+    from safetensors.torch import save_file
+
+    (tmp_path / "broken").mkdir()
+    save_file({k: v.contiguous() for k, v in state.items()}, tmp_path / "broken" / "model.safetensors")
+    with pytest.raises(ValueError, match=r"missing \(not in the checkpoint\).*action_out_proj.bias"):
+        make_policy_and_processors(tiny_dataset.meta, init_from_pi05=str(tmp_path / "broken"))
+    with pytest.raises(ValueError, match="shape mismatch"):
+        make_policy_and_processors(tiny_dataset.meta, init_from_pi05=str(tmp_path / "broken"), max_action_dim=16)
+
+
+def test_save_and_load_round_trip_is_exact(policy_bundle, raw_batch, tmp_path):
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    policy, pre, post, batch = policy_bundle
+    policy.save_pretrained(tmp_path)
+    pre.save_pretrained(tmp_path)
+    post.save_pretrained(tmp_path)
+    cfg = PreTrainedConfig.from_pretrained(tmp_path)
+    assert cfg.type == "temporalflow" and cfg.history_offsets == (15, 8)
+    loaded = get_policy_class(cfg.type).from_pretrained(tmp_path, config=cfg)
+    assert isinstance(loaded, TemporalFlowPolicy)
+    sd, lsd = policy.state_dict(), loaded.state_dict()
+    assert sd.keys() == lsd.keys() and all(torch.equal(sd[k], lsd[k]) for k in sd)
+    pre2, post2 = make_pre_post_processors(cfg, pretrained_path=str(tmp_path))
+    b1, b2 = pre(raw_batch), pre2(raw_batch)
+    assert torch.equal(b1["observation.language.tokens"], b2["observation.language.tokens"])
+    noise = torch.randn(4, 16, 32)
+    torch.testing.assert_close(post(loaded._predict_chunk(b2, noise=noise)), post2(policy._predict_chunk(b1, noise=noise)),
+                               rtol=0, atol=0)
+
+
+def test_loading_a_mismatched_checkpoint_is_an_error(policy_bundle, tmp_path):
+    from lerobot.configs.policies import PreTrainedConfig
+
+    policy, *_ = policy_bundle
+    policy.save_pretrained(tmp_path)
+    cfg = PreTrainedConfig.from_pretrained(tmp_path)
+    cfg.history_mode = "q8_only"  # the checkpoint has q15's decoder and two queries
+    with pytest.raises(RuntimeError):
+        TemporalFlowPolicy.from_pretrained(tmp_path, config=cfg)
+
+
+def test_push_to_hub_uploads_config_and_weights_without_network(policy_bundle, monkeypatch, tmp_path):
+    from huggingface_hub import HfApi
+
+    policy, *_ = policy_bundle
+    uploaded = {}
+
+    def fake_upload_folder(self, *, repo_id, folder_path, **kw):
+        from pathlib import Path
+
+        uploaded["repo_id"] = repo_id
+        uploaded["files"] = sorted(p.name for p in Path(folder_path).iterdir())
+        uploaded["config"] = json.loads((Path(folder_path) / "config.json").read_text())
+        return type("Commit", (), {"repo_url": type("Url", (), {"url": f"https://hf.co/{repo_id}"})()})()
+
+    monkeypatch.setattr(HfApi, "create_repo", lambda self, repo_id, **kw: type("R", (), {"repo_id": repo_id})())
+    monkeypatch.setattr(HfApi, "upload_folder", fake_upload_folder)
+    from huggingface_hub import ModelCard
+
+    monkeypatch.setattr(ModelCard, "validate", lambda self, *a, **k: None)  # card validation is a hub API call
+    policy.config.repo_id = "me/temporalflow-tiny"
+    from lerobot.configs.default import DatasetConfig
+    from lerobot.configs.train import TrainPipelineConfig
+
+    policy.push_model_to_hub(TrainPipelineConfig(dataset=DatasetConfig(repo_id="local/tiny"), policy=policy.config))
+    assert uploaded["repo_id"] == "me/temporalflow-tiny"
+    assert {"config.json", "model.safetensors", "train_config.json", "README.md"} <= set(uploaded["files"])
+    assert uploaded["config"]["type"] == "temporalflow"
+
+
+def test_full_size_parameter_count_is_pi05_plus_new_modules():
+    from lerobot.policies.pi05.configuration_pi05 import PI05Config
+    from lerobot.policies.pi05.modeling_pi05 import PI05Pytorch
+
+    from lerobot_temporalflow import TemporalFlowConfig
+    from lerobot_temporalflow.temporal_model import TemporalFlowPytorch
+
+    with torch.device("meta"):
+        pi05 = PI05Pytorch(PI05Config(device="cpu"))
+        ours = TemporalFlowPytorch(TemporalFlowConfig(model_size="full", device="cpu"))
+    n_pi05 = sum(p.numel() for p in pi05.parameters())
+    n_new = sum(p.numel() for p in ours.temporal.parameters())
+    width, hidden = 2048, 512
+    decoder = 2 * width + 2 * (width * width + width) + (width * hidden + hidden) + (hidden * 2 + 2)
+    assert n_new == 2 * width + 2 * width + 2 * width + 2 * decoder  # frame/invalid embeds, q8/q15, D8 + D15
+    assert sum(p.numel() for p in ours.parameters()) == n_pi05 + n_new
+    print(f"pi05 {n_pi05:,} + temporal {n_new:,} = {n_pi05 + n_new:,}")
+
+
+def test_peft_keeps_temporal_modules_trainable_and_saved(policy_bundle):
+    policy, *_ = policy_bundle
+    targets = policy._get_default_peft_targets()
+    assert targets["modules_to_save"] == ["temporal"]
+    import re
+
+    names = [n for n, _ in policy.named_modules()]
+    assert any(re.fullmatch(targets["target_modules"], n) for n in names)
