@@ -8,6 +8,7 @@ from . import dataset_hooks
 from .configuration_temporalflow import TemporalFlowConfig
 from .modeling_temporalflow import TemporalFlowPolicy
 from .processor_temporalflow import make_temporalflow_pre_post_processors
+from .sim import fake_env  # noqa: F401  registers --env.type=temporalflow_toy (CI's fast env for lerobot-eval)
 
 dataset_hooks.install()
 
