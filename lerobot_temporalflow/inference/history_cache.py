@@ -75,6 +75,8 @@ class HistoryCache:
             self._reset()
 
     def _reset(self) -> None:
+        if getattr(self, "step", 0) > 0:
+            logger.info("%s", self.summary())
         self.close()
         self.step = 0  # index of the next observation
         self.batch_size: int | None = None
@@ -85,6 +87,8 @@ class HistoryCache:
         self._errors: list[BaseException] = []
         self.encodes_on_critical_path = 0  # history encodes done synchronously at a replan (for tests/benchmarks)
         self.encodes_in_worker = 0  # encodes submitted to the worker
+        self.replans = 0
+        self._first_full_replan: int | None = None
 
     def close(self) -> None:
         if self._finalizer is not None:
@@ -97,6 +101,14 @@ class HistoryCache:
             # No thread outlives the cache: garbage collection of the cache shuts the worker down too.
             self._finalizer = weakref.finalize(self, _shutdown, self._executor)
         return self._executor
+
+    def summary(self) -> str:
+        """One line per episode (logged at reset): shows the cache ran, and where its encodes happened."""
+        return (
+            f"temporalflow history cache ({self.mode}): {self.step} steps, {self.replans} replans, "
+            f"{self.encodes_in_worker} history encodes in the worker, {self.encodes_on_critical_path} on the "
+            f"critical path"
+        )
 
     @property
     def num_entries(self) -> int:
@@ -249,11 +261,20 @@ class HistoryCache:
                 f"replan at step {t}: the cache holds steps up to {latest} and allows a lag of max_lag={self.max_lag}"
             )
         sources = [self.source_step(t, rho) for rho in self.offsets]
+        first_full = self._first_full_replan is None and not any(pad for _, pad in sources)
+        if first_full:
+            self._first_full_replan = t
+            ready = sum(isinstance(self.features.get(s), Future) or s in self.features for s, _ in sources)
+            logger.info(
+                "temporalflow history cache (%s): first replan with full history at step %d reads steps %s "
+                "(%d/%d precomputed by the worker)", self.mode, t, [s for s, _ in sources], ready, len(sources)
+            )
         if self.mode == "naive":
             feats = [self._encode_now(s) for s, _ in sources]
         else:
             feats = [self._feature(s) for s, _ in sources]
         self.next_replan = max(self.next_replan, t + self.n_action_steps)
+        self.replans += 1
         self._evict()
         is_pad = torch.tensor([[pad for _, pad in sources]], device=feats[0].device).expand(self.batch_size, -1)
         return torch.stack(feats, dim=1), is_pad, [s for s, _ in sources]  # H x (B, N, D) -> (B, H, N, D)

@@ -1,0 +1,62 @@
+"""The deployment paths: lerobot-eval with the cache on, and RTC refusing a history policy."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.slow
+def test_lerobot_eval_completes_with_the_async_cache(tiny_checkpoint, tmp_path):
+    """The real console script, the plugin discovered with no flag (lerobot_policy_temporalflow distribution)."""
+    exe = Path(sys.executable).parent / "lerobot-eval"
+    out = tmp_path / "eval"
+    cmd = [str(exe), f"--policy.path={tiny_checkpoint}", "--env.type=temporalflow_toy", "--env.episode_length=40",
+           "--eval.n_episodes=2", "--eval.batch_size=2", "--eval.use_async_envs=false", "--policy.device=cpu",
+           "--policy.history_cache=async", f"--output_dir={out}"]
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    info = json.loads((out / "eval_info.json").read_text())
+    overall = info["overall"]
+    assert overall["n_episodes"] == 2, overall
+    # The cache logs the episode's first replan with unpadded history: step 16 reads frames 1 and 8, both encoded
+    # by the worker while the first chunk executed.
+    log = proc.stderr + proc.stdout
+    assert "history cache (async): first replan with full history at step 16 reads steps [1, 8] (2/2 precomputed" \
+        in log, log[-3000:]
+
+
+def test_rtc_refuses_a_history_policy_and_accepts_pi05_mode(tiny_checkpoint, tiny_dataset):
+    """RTC's engine forwards only the latest observation to predict_action_chunk (rollout/inference/rtc.py), so
+    every tick in between would miss the history cache: with history, supports_rtc() is False and lerobot-rollout's
+    --inference.type=rtc stops at build time with its 'use --inference.type=sync' message, before any hardware."""
+    from threading import Event
+
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.rollout.context import build_rollout_context
+    from lerobot.rollout.inference.factory import RTCInferenceConfig
+    from lerobot.rollout.inference.rtc import supports_rtc_inference
+
+    from tests.policy.tiny import make_policy_and_processors
+
+    policy_cfg = PreTrainedConfig.from_pretrained(tiny_checkpoint)
+    policy_cfg.pretrained_path = tiny_checkpoint
+    cfg = SimpleNamespace(policy=policy_cfg, inference=RTCInferenceConfig(), use_torch_compile=False, device="cpu")
+    with pytest.raises(ValueError, match=r"RTC inference is not supported by policy type 'temporalflow'.*"
+                                         r"--inference.type=sync"):
+        build_rollout_context(cfg, Event())
+
+    with_history, _, _ = make_policy_and_processors(tiny_dataset.meta)
+    without, _, _ = make_policy_and_processors(tiny_dataset.meta, history_mode="none")
+    assert not with_history.supports_rtc() and not supports_rtc_inference(with_history)
+    assert without.supports_rtc() and supports_rtc_inference(without)  # pi05's RTC path stays available
+    with_history.close()
