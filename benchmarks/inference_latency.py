@@ -1,0 +1,171 @@
+"""Per-replan latency of pi05, temporalflow ``naive`` and temporalflow ``async`` (paper §III-D eq. latency, §IV-D).
+
+One run, one model size, random weights (latency does not depend on them). Components, each the median of
+``--reps`` timed calls at batch 1 with the history features already at hand:
+
+  T_vision  SigLIP+projector encodes of the current frames (every camera; P_std's images)
+  T_frame   one history-frame encode (what naive adds twice per replan)
+  T_joint   the prefix/KV pass of the full temporalflow prefix, without its image encodes
+  T_action  the denoising loop (num_inference_steps expert passes)
+
+Then each policy runs an episode through ``select_action`` every control step (so frames flow through the cache)
+with a sleep of ``--control-dt`` seconds after each step standing in for the robot executing the action: the async
+worker's encodes overlap it. The replanning calls after ``--warmup`` replans are timed (15 by default).
+
+Targets: async / (T_vision + T_joint + T_action) <= 1.05 and (naive - async) / (2 T_frame) ~= 1.
+
+  python benchmarks/inference_latency.py --model-size tiny
+  python benchmarks/inference_latency.py --model-size small
+  python benchmarks/inference_latency.py --model-size full --device cuda --dtype bfloat16   # GPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+HEAD, WRIST, STATE_DIM = "observation.images.head", "observation.images.wrist", 6
+
+
+def build(model_size: str, history_mode: str, history_cache: str, device: str, dtype: str, seed: int = 0):
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from lerobot_temporalflow import TemporalFlowConfig, TemporalFlowPolicy, make_temporalflow_pre_post_processors
+
+    cfg = TemporalFlowConfig(
+        model_size=model_size, history_mode=history_mode, history_cache=history_cache, device=device, dtype=dtype,
+        push_to_hub=False, chunk_size=16, n_action_steps=16, history_camera=HEAD, num_inference_steps=10,
+        tokenizer_max_length=48,
+        input_features={HEAD: PolicyFeature(FeatureType.VISUAL, (3, 224, 224)),
+                        WRIST: PolicyFeature(FeatureType.VISUAL, (3, 224, 224)),
+                        "observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,))},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (STATE_DIM,))},
+    )
+    torch.manual_seed(seed)
+    policy = TemporalFlowPolicy(cfg).to(device).eval()
+    pre, _ = make_temporalflow_pre_post_processors(cfg, dataset_stats=None)
+    return policy, pre
+
+
+def observations(pre, steps: int, device: str):
+    """Preprocessed single-env observations (preprocessing is not part of the replan latency)."""
+    out = []
+    for s in range(steps):
+        g = torch.Generator().manual_seed(s)
+        raw = {HEAD: torch.rand(1, 3, 224, 224, generator=g), WRIST: torch.rand(1, 3, 224, 224, generator=g),
+               "observation.state": torch.rand(1, STATE_DIM, generator=g), "task": ["push the square"]}
+        out.append({k: v.to(device) if torch.is_tensor(v) else v for k, v in pre(raw).items()})
+    return out
+
+
+def sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def timed(fn, reps: int, device: str) -> float:
+    """Median seconds of fn() over reps calls (after one untimed call)."""
+    fn()
+    times = []
+    for _ in range(reps):
+        sync(device)
+        t0 = time.perf_counter()
+        fn()
+        sync(device)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+@torch.no_grad()
+def components(policy, batch, reps: int, device: str) -> dict[str, float]:
+    from lerobot_temporalflow.modeling_temporalflow import to_siglip_input
+    from lerobot_temporalflow.temporal_model import History
+
+    model, cfg = policy.model, policy.config
+    images, img_masks, tokens, masks, _ = policy._model_inputs(batch)
+    frame = to_siglip_input(batch[HEAD], cfg.image_resolution)
+    feats = model.embed_history_frame(frame)
+    history = History(torch.stack([feats] * len(cfg.history_frame_offsets), 1),
+                      torch.zeros(1, len(cfg.history_frame_offsets), dtype=torch.bool, device=device))
+    t_frame = timed(lambda: model.embed_history_frame(frame), reps, device)
+    t_vision = timed(lambda: [model.paligemma_with_expert.embed_image(img) for img in images], reps, device)
+    t_prefix = timed(lambda: model.encode_prefix(images, img_masks, tokens, masks, history), reps, device)
+    noise = model.sample_noise((1, cfg.chunk_size, cfg.max_action_dim), tokens.device)
+    t_sample = timed(lambda: model.sample_actions(images, img_masks, tokens, masks, noise=noise, history=history),
+                     reps, device)
+    return {"T_vision": t_vision, "T_frame": t_frame, "T_joint": t_prefix - t_vision, "T_action": t_sample - t_prefix}
+
+
+@torch.no_grad()
+def replan_latencies(policies: dict, batches, warmup: int, replans: int, control_dt: float, device: str):
+    """Per-replan select_action seconds of each policy. The policies run in lockstep (each control step calls
+    every policy once, then sleeps control_dt), so load from other processes on a shared machine hits all alike."""
+    for policy in policies.values():
+        policy.reset()
+    n = 16
+    times = {name: [] for name in policies}
+    for step, batch in enumerate(batches[: (warmup + replans) * n]):
+        for name, policy in policies.items():
+            sync(device)
+            t0 = time.perf_counter()
+            policy.select_action(batch)
+            sync(device)
+            if step % n == 0 and step // n >= warmup:
+                times[name].append(time.perf_counter() - t0)
+        time.sleep(control_dt)  # the robot executes this step's action; the async worker encodes meanwhile
+    for policy in policies.values():
+        cache = policy.history_cache
+        if cache is not None and cache.mode == "async":
+            # after the episode start, every history frame must have come from the worker
+            assert cache.encodes_on_critical_path <= 1, cache.summary()
+        policy.close()
+    return times
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model-size", default="tiny", choices=["tiny", "small", "full"])
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    p.add_argument("--replans", type=int, default=15)
+    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--reps", type=int, default=9, help="timed calls per component")
+    p.add_argument("--control-dt", type=float, default=None,
+                   help="seconds per executed step (default: 1.5 T_frame, so the worker keeps up)")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1 leaves a core for the worker)")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+
+    policies = {
+        "pi05 (history_mode=none)": build(args.model_size, "none", "async", args.device, args.dtype),
+        "temporalflow naive": build(args.model_size, "queries", "naive", args.device, args.dtype),
+        "temporalflow async": build(args.model_size, "queries", "async", args.device, args.dtype),
+    }
+    tf_policy, pre = policies["temporalflow async"]
+    batches = observations(pre, (args.warmup + args.replans) * 16, args.device)
+    comp = components(tf_policy, batches[0], args.reps, args.device)
+    dt = args.control_dt if args.control_dt is not None else max(1.5 * comp["T_frame"], 0.002)
+
+    runs = replan_latencies({k: v[0] for k, v in policies.items()}, batches, args.warmup, args.replans, dt,
+                            args.device)
+    lat = {name: statistics.median(t) for name, t in runs.items()}
+
+    ms = lambda s: f"{1000 * s:9.2f} ms"  # noqa: E731
+    print(f"\nmodel_size={args.model_size} device={args.device} dtype={args.dtype} threads={args.threads} "
+          f"replans={args.replans} (after {args.warmup} warm-up) control_dt={1000 * dt:.1f} ms")
+    for k, v in comp.items():
+        print(f"  {k:<28}{ms(v)}")
+    for k, v in lat.items():
+        print(f"  {k:<28}{ms(v)}   (median per-replan select_action)")
+    budget = comp["T_vision"] + comp["T_joint"] + comp["T_action"]
+    naive, async_, pi05 = lat["temporalflow naive"], lat["temporalflow async"], lat["pi05 (history_mode=none)"]
+    print(f"  async / (T_vision+T_joint+T_action) = {async_ / budget:.3f}   (target <= 1.05)")
+    print(f"  (naive - async) / (2 T_frame)       = {(naive - async_) / (2 * comp['T_frame']):.3f}   (target ~ 1)")
+    print(f"  async / pi05                        = {async_ / pi05:.3f}")
+
+
+if __name__ == "__main__":
+    main()
