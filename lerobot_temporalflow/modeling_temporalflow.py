@@ -260,8 +260,8 @@ class TemporalFlowPolicy(PI05Policy):
         device = next(self.parameters()).device
         self.history_cache.observe(to_siglip_input(batch[cam].to(device), self.config.image_resolution))
 
-    def _history_from_cache(self) -> History:
-        feats, is_pad, _ = self.history_cache.history_at_replan()
+    def _history_from_cache(self, step: int | None = None) -> History:
+        feats, is_pad, _ = self.history_cache.history_at_replan(step)
         return History(feats, is_pad)
 
     @torch.no_grad()
@@ -284,10 +284,13 @@ class TemporalFlowPolicy(PI05Policy):
             self._observe(batch)
         return self._predict_chunk(batch, **kwargs)
 
-    def _predict_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
+    def _predict_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None,
+                       history_step: int | None = None, **kwargs) -> Tensor:
+        """history_step: the cache step this observation was recorded at (default: the latest; the policy server
+        replans on an observation that may be older than the latest it recorded)."""
         images, img_masks, tokens, masks, history = self._model_inputs(batch)
         if self.config.uses_history and history is None:
-            history = self._history_from_cache()
+            history = self._history_from_cache(history_step)
         actions = self.model.sample_actions(images, img_masks, tokens, masks, noise=noise, history=history, **kwargs)
         return actions[:, :, : self.config.output_features[ACTION].shape[0]]
 
