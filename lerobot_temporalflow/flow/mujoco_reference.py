@@ -1,4 +1,6 @@
-"""Independent reference for the flow labels, built on MuJoCo alone (notes/flow-label-rendering §4).
+"""Independent reference for the flow labels, built on MuJoCo alone (notes/flow-label-rendering §4): the test oracle
+and the baseline of benchmarks/labels.py. Also a way to check a new MJCF/URDF embodiment against MuJoCo's own
+renderer.
 
 It shares nothing with the pipeline under test except the robot's source file: geometry and visibility come from
 MuJoCo's own segmentation + depth render (OpenGL), body poses from MjData after mj_kinematics, the camera from
@@ -95,33 +97,38 @@ class MujocoOracle:
         Twb = np.eye(4); Twb[:3, :3] = self.d.xmat[self.base].reshape(3, 3); Twb[:3, 3] = self.d.xpos[self.base]
         return np.linalg.inv(Twc) @ Twb
 
-    def pixel_flow(self, q_s, q_t, max_residual=0.005):
-        """Per-pixel valid flow on the unrotated 224 plane: (S, S) bool valid, (S, S, 2) flow / S."""
-        S = self.size
-        self._pose(q_s)
-        body_s, depth_s = self._render()
+    def frame(self, q) -> dict:
+        """One render at configuration q: robot body id per pixel, depth, camera (OpenCV) and body poses."""
+        self._pose(q)
+        body, depth = self._render()
         R, p, f, c = self.camera_cv()
-        rows, cols = np.nonzero(body_s >= 0)
+        return {"body": body, "depth": depth, "R": R, "p": p, "f": f, "c": c,
+                "xpos": self.d.xpos.copy(), "xmat": self.d.xmat.reshape(-1, 3, 3).copy()}
+
+    def pixel_flow(self, q_s, q_t, max_residual=0.005):
+        return self.pixel_flow_frames(self.frame(q_s), self.frame(q_t), max_residual)
+
+    def pixel_flow_frames(self, fs: dict, ft: dict, max_residual=0.005):
+        """Per-pixel valid flow on the unrotated plane from two renders: (S, S) bool valid, (S, S, 2) flow / S."""
+        S = self.size
+        rows, cols = np.nonzero(fs["body"] >= 0)
         u, v = cols + 0.5, rows + 0.5
-        z = depth_s[rows, cols]
+        z = fs["depth"][rows, cols]
+        f, c = fs["f"], fs["c"]
         Xc = np.stack([(u - c) / f * z, (v - c) / f * z, z], 1)
-        Xw = Xc @ R.T + p
-        b = body_s[rows, cols]
-        Rb, pb = self.d.xmat[b].reshape(-1, 3, 3).copy(), self.d.xpos[b].copy()
-        Xb = np.einsum("nji,nj->ni", Rb, Xw - pb)  # R_b(s)^T (X - p_b(s))
-        self._pose(q_t)
-        body_t, depth_t = self._render()
-        R2, p2, f2, c2 = self.camera_cv()
-        Rt, pt = self.d.xmat[b].reshape(-1, 3, 3), self.d.xpos[b]
-        Xt = np.einsum("nij,nj->ni", Rt, Xb) + pt
+        Xw = Xc @ fs["R"].T + fs["p"]
+        b = fs["body"][rows, cols]
+        Xb = np.einsum("nji,nj->ni", fs["xmat"][b], Xw - fs["xpos"][b])  # R_b(s)^T (X - p_b(s))
+        Xt = np.einsum("nij,nj->ni", ft["xmat"][b], Xb) + ft["xpos"][b]
+        R2, p2, f2, c2 = ft["R"], ft["p"], ft["f"], ft["c"]
         Xtc = (Xt - p2) @ R2
         ok = Xtc[:, 2] > 1e-6
         ut = f2 * Xtc[:, 0] / Xtc[:, 2] + c2
         vt = f2 * Xtc[:, 1] / Xtc[:, 2] + c2
         ok &= (ut >= 0) & (ut < S) & (vt >= 0) & (vt < S)
         qx, qy = np.clip(ut.astype(int), 0, S - 1), np.clip(vt.astype(int), 0, S - 1)
-        ok &= body_t[qy, qx] == b
-        zt = depth_t[qy, qx]
+        ok &= ft["body"][qy, qx] == b
+        zt = ft["depth"][qy, qx]
         Xhat = np.stack([(qx + 0.5 - c2) / f2 * zt, (qy + 0.5 - c2) / f2 * zt, zt], 1) @ R2.T + p2
         ok &= np.linalg.norm(Xhat - Xt, axis=1) <= max_residual
         valid = np.zeros((S, S), bool)
@@ -134,7 +141,10 @@ class MujocoOracle:
     def labels(self, q_s, q_t, op: str | None = None, content_rows: tuple[int, int] | None = None,
                patch: int = 14, min_coverage: float = 0.1, max_residual=0.005):
         """Patch labels after an image op applied to the rendered arrays, with pad rows outside content_rows cut."""
-        valid, flow = self.pixel_flow(q_s, q_t, max_residual)
+        return self.pool(*self.pixel_flow(q_s, q_t, max_residual), op, content_rows, patch, min_coverage)
+
+    def pool(self, valid, flow, op=None, content_rows=None, patch: int = 14, min_coverage: float = 0.1):
+        valid, flow = valid.copy(), flow.copy()
         if content_rows is not None:
             valid[: content_rows[0]] = False
             valid[content_rows[1]:] = False

@@ -21,7 +21,7 @@ from lerobot_temporalflow.flow.robot import RobotModel
 
 
 @numba.njit(cache=True, nogil=True)
-def _project_vertices(verts, vlink, link_P, sx, sy, sw):
+def _project_vertices(verts, vlink, link_P, sx, sy, sw, ipix):
     for i in range(verts.shape[0]):
         P = link_P[vlink[i]]
         x, y, z = verts[i, 0], verts[i, 1], verts[i, 2]
@@ -35,25 +35,36 @@ def _project_vertices(verts, vlink, link_P, sx, sy, sw):
         else:
             sx[i] = 0.0
             sy[i] = 0.0
+        # floor(s - 0.5): the pixel-centre column/row just left of/above the vertex. floor is monotonic, so a triangle
+        # whose three vertices share it in x (or y) contains no pixel centre: most triangles at 224² are sub-pixel and
+        # are rejected from these 8 bytes instead of six doubles
+        ipix[i, 0] = int(math.floor(min(max(sx[i], -1e6), 1e6) - 0.5))
+        ipix[i, 1] = int(math.floor(min(max(sy[i], -1e6), 1e6) - 0.5))
 
 
 @numba.njit(cache=True, nogil=True)
-def _rasterize(faces, sx, sy, sw, x0, y0, x1, y1, front_sign, cull, znear, depth, fid):
+def _rasterize(faces, sx, sy, sw, ipix, x0, y0, x1, y1, front_sign, cull, znear, depth, fid):
     for f in range(faces.shape[0]):
         a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+        ia0, ib0, ic0 = ipix[a, 0], ipix[b, 0], ipix[c, 0]
+        if ia0 == ib0 and ib0 == ic0:
+            continue
+        ia1, ib1, ic1 = ipix[a, 1], ipix[b, 1], ipix[c, 1]
+        if ia1 == ib1 and ib1 == ic1:
+            continue
         wa, wb, wc = sw[a], sw[b], sw[c]
         if wa <= znear or wb <= znear or wc <= znear:
             continue  # near-plane clipping is not implemented: such triangles are dropped (documented limitation)
-        ax, ay, bx, by, cx, cy = sx[a], sy[a], sx[b], sy[b], sx[c], sy[c]
-        # pixel centres (i + 0.5) inside the bbox, clamped to the image-content rectangle
-        ix0 = max(int(math.ceil(min(ax, bx, cx) - 0.5)), x0)
-        ix1 = min(int(math.floor(max(ax, bx, cx) - 0.5)), x1 - 1)
+        # pixel centres (i + 0.5) inside the bbox, from the floors above, clamped to the image-content rectangle
+        ix0 = max(min(ia0, ib0, ic0) + 1, x0)
+        ix1 = min(max(ia0, ib0, ic0), x1 - 1)
         if ix0 > ix1:
             continue
-        iy0 = max(int(math.ceil(min(ay, by, cy) - 0.5)), y0)
-        iy1 = min(int(math.floor(max(ay, by, cy) - 0.5)), y1 - 1)
+        iy0 = max(min(ia1, ib1, ic1) + 1, y0)
+        iy1 = min(max(ia1, ib1, ic1), y1 - 1)
         if iy0 > iy1:
             continue
+        ax, ay, bx, by, cx, cy = sx[a], sy[a], sx[b], sy[b], sx[c], sy[c]
         area = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
         if area == 0.0:
             continue
@@ -124,6 +135,7 @@ class Renderer:
         self.faces = np.ascontiguousarray(robot.faces, dtype=np.int32)
         n = len(self.verts)
         self._sx, self._sy, self._sw = np.empty(n), np.empty(n), np.empty(n)
+        self._ipix = np.empty((n, 2), np.int32)
 
     def link_projections(self, P: np.ndarray, T_links: np.ndarray) -> np.ndarray:
         """(3, 4) base->plane and (L, 4, 4) base<-link -> (L, 3, 4) link->plane."""
@@ -135,12 +147,14 @@ class Renderer:
             out = RenderBuffers(np.empty((S, S), np.int32), np.zeros((S, S, 3)), np.empty((S, S)))
         out.depth.fill(np.inf)
         fid = np.full((S, S), -1, np.int32)
-        _project_vertices(self.verts, self.vlink, np.ascontiguousarray(link_P), self._sx, self._sy, self._sw)
+        _project_vertices(self.verts, self.vlink, np.ascontiguousarray(link_P), self._sx, self._sy, self._sw, self._ipix)
         # front faces (counter-clockwise seen from outside) have negative signed area in a y-down image; a mirrored
         # plane mapping reverses that
         front_sign = 1.0 if mirrored else -1.0
         x0, y0, x1, y1 = valid
-        _rasterize(self.faces, self._sx, self._sy, self._sw, x0, y0, x1, y1, front_sign, self.cull, znear, out.depth, fid)
+        _rasterize(
+            self.faces, self._sx, self._sy, self._sw, self._ipix, x0, y0, x1, y1, front_sign, self.cull, znear, out.depth, fid
+        )
         _resolve(self.faces, self.verts, self.vlink, self._sx, self._sy, self._sw, fid, out.link, out.xl)
         return out
 

@@ -26,8 +26,13 @@ MESH_EXTENSIONS = (".stl", ".obj", ".dae", ".ply", ".glb", ".gltf", ".off")
 def weld(V: np.ndarray, F: np.ndarray):
     """Merge bit-identical vertices (STL and MuJoCo meshes repeat them per face): fewer vertices to project, same
     triangles."""
-    U, inv = np.unique(V, axis=0, return_inverse=True)
-    return U, inv.reshape(-1)[F].astype(np.int32)
+    U, first, inv = np.unique(V, axis=0, return_index=True, return_inverse=True)
+    # keep file order (np.unique sorts by coordinate): faces then touch nearby vertices, which keeps the rasterizer's
+    # per-face vertex gathers in cache (~2x faster face loop)
+    order = np.argsort(first)
+    rank = np.empty(len(order), np.int64)
+    rank[order] = np.arange(len(order))
+    return U[order], rank[inv.reshape(-1)][F].astype(np.int32)
 
 
 def rpy_matrix(rpy) -> np.ndarray:
