@@ -9,6 +9,7 @@ import contextvars
 import logging
 from pathlib import Path
 
+import numpy as np
 import torch
 from lerobot.policies.common.vla_utils import resize_with_pad_torch
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
@@ -300,8 +301,8 @@ def _open_label_lookup(config: TemporalFlowConfig, dataset_meta):
     global frame index). None of them with lambda > 0 is a start-up error, never a NaN loss later."""
     features = getattr(dataset_meta, "features", {}) or {}
     if all(flow_key(rho) in features for rho in config.query_offsets):
-        return None  # materialized into the dataset: they arrive in the batch
-    from .data.attach import find_label_store
+        return None  # materialized into the dataset (add_features): they arrive in the batch
+    from .data.label_store import find_label_store
 
     root = getattr(dataset_meta, "root", None)
     store = find_label_store(root) if root is not None else None
@@ -312,5 +313,26 @@ def _open_label_lookup(config: TemporalFlowConfig, dataset_meta):
             f"{flow_key(config.query_offsets[0])!r} features nor a label sidecar. Run `lerobot-temporalflow-label` "
             "on it, or set --policy.flow_loss_weight=0 (the '2Q w/o flow' ablation)."
         )
-    store.check_fresh(dataset_meta)
-    return store.lookup_torch
+    return SidecarLabels(store, dataset_meta, config.query_offsets)
+
+
+class SidecarLabels:
+    """Flow labels of a batch looked up by its global frame `index` in the memory-mapped sidecar (no dataset copy)."""
+
+    def __init__(self, store, dataset_meta, intervals: tuple[int, ...]):
+        store.check_fresh(dataset_meta.root)  # refuses labels of another dataset state
+        missing = [rho for rho in intervals if rho not in store.intervals]
+        if missing:
+            raise ValueError(f"{store.dir}: labels for intervals {store.intervals}, the policy needs {missing}")
+        if store.num_frames != dataset_meta.total_frames:
+            raise ValueError(f"{store.dir}: labels for {store.num_frames} frames, dataset has {dataset_meta.total_frames}")
+        self.store = store
+        self._arrays = None  # mapped lazily, after any fork
+
+    def __call__(self, index: Tensor, rho: int) -> tuple[Tensor, Tensor]:
+        if self._arrays is None:
+            self._arrays = self.store.arrays(mmap=True)
+        idx = index.detach().cpu().long().numpy()
+        flow = torch.from_numpy(np.asarray(self._arrays[f"flow_{rho}"][idx], dtype=np.float32))  # (B, 16, 16, 2)
+        mask = torch.from_numpy(np.asarray(self._arrays[f"mask_{rho}"][idx], dtype=np.float32))  # (B, 16, 16)
+        return flow, mask
