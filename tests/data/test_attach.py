@@ -4,8 +4,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from conftest import LIBERO_YAML, load_dataset
-from test_labelling import _rewrite_column
+from data_fixtures import LIBERO_YAML, load_dataset, rewrite_column
 
 from lerobot_temporalflow.constants import flow_key, flow_mask_key
 from lerobot_temporalflow.data import (
@@ -77,7 +76,7 @@ def test_stale_labels_are_refused(dataset_copy, tmp_path):
         c[3, 0] += 0.01
         return c
 
-    _rewrite_column(dataset_copy, "observation.joint_pos", nudge)
+    rewrite_column(dataset_copy, "observation.joint_pos", nudge)
     with pytest.raises(StaleLabelsError, match=r"the dataset at .* changed since labelling"):
         attach_flow_labels(load_dataset(dataset_copy))
 

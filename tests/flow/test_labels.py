@@ -1,6 +1,6 @@
 import numpy as np
 import pytest
-from conftest import BOX, PANDA_HOME, toy_camera
+from flow_fixtures import BOX, PANDA_HOME, toy_camera
 
 from lerobot_temporalflow.flow import Camera, ImageTransform, RobotModel, compute_flow_labels, fovy_intrinsics
 from lerobot_temporalflow.flow.labels import label_sequence

@@ -4,7 +4,7 @@ and camera poses, a non-square camera (pad) and the image ops (180° rotation, L
 
 import numpy as np
 import pytest
-from conftest import PANDA_HOME, so101_urdf
+from flow_fixtures import PANDA_HOME, so101_urdf
 from lerobot_temporalflow.flow.mujoco_reference import MujocoOracle, compile_with_camera, look_at_mj, urdf_for_mujoco
 
 from lerobot_temporalflow.flow import Camera, ImageTransform, compute_flow_labels

@@ -1,0 +1,56 @@
+"""Shared builders for the data tests: a tiny LIBERO-like LeRobotDataset."""
+
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[2]
+LIBERO_YAML = REPO / "configs" / "embodiments" / "libero_panda_agentview.yaml"
+PANDA_HOME = np.array([0, -0.161, 0.0, -2.445, 0.0, 2.227, np.pi / 4])
+EPISODE_LENGTHS = (30, 22, 26)
+
+
+def make_libero_like_dataset(root: Path, lengths=EPISODE_LENGTHS, seed=0):
+    """A tiny LeRobot v3 dataset with the columns the LIBERO embodiment reads (random-walk arm joints, gripper
+    qpos in observation.state[6:8]) and a 256x256 image camera (blank: labels never read pixels)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    features = {
+        "observation.images.image": {"dtype": "image", "shape": (256, 256, 3), "names": ["height", "width", "channels"]},
+        "observation.state": {"dtype": "float32", "shape": (8,), "names": None},
+        "observation.joint_pos": {"dtype": "float32", "shape": (7,), "names": None},
+        "action": {"dtype": "float32", "shape": (7,), "names": None},
+    }
+    ds = LeRobotDataset.create(repo_id="local/libero_tiny", fps=10, features=features, root=root, use_videos=False)
+    rng = np.random.default_rng(seed)
+    img = np.zeros((256, 256, 3), np.uint8)
+    for n in lengths:
+        q = PANDA_HOME + np.cumsum(rng.normal(0, 0.04, (n, 7)), 0)
+        g = np.clip(0.02 + np.cumsum(rng.normal(0, 0.003, n)), 0.0, 0.04)
+        for t in range(n):
+            state = np.r_[np.zeros(6), g[t], -g[t]].astype(np.float32)
+            ds.add_frame({"observation.images.image": img, "observation.state": state,
+                          "observation.joint_pos": q[t].astype(np.float32),
+                          "action": np.zeros(7, np.float32), "task": "reach"})
+        ds.save_episode()
+    ds.finalize()
+    return root
+
+
+def load_dataset(root):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    return LeRobotDataset("local/libero_tiny", root=root)
+
+
+def rewrite_column(root, key, fn):
+    """Edit one vector column of the (single) data parquet file in place."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    f = next((root / "data").glob("chunk-*/file-*.parquet"))
+    t = pq.read_table(f)
+    col = np.stack(t.column(key).to_numpy(zero_copy_only=False)).astype(np.float32)
+    col = fn(col)
+    arr = pa.array(list(col), type=t.schema.field(key).type)
+    pq.write_table(t.set_column(t.schema.get_field_index(key), key, arr), f)
