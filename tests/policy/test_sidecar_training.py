@@ -1,0 +1,64 @@
+"""Training reads flow labels from the dataset's sidecar by global frame index (no dataset copy), and refuses
+stale ones at start-up."""
+
+import numpy as np
+import pytest
+import torch
+
+from lerobot_temporalflow.modeling_temporalflow import SidecarLabels, to_siglip_input
+from tests.policy.tiny import HEAD, make_policy_and_processors, training_batch
+
+
+@pytest.fixture(scope="module")
+def labelled_root(tmp_path_factory):
+    from lerobot_temporalflow.data.labelling import label_dataset
+    from tests.data.data_fixtures import LIBERO_YAML, make_libero_like_dataset
+
+    root = make_libero_like_dataset(tmp_path_factory.mktemp("side") / "libero_tiny", lengths=(20, 18))
+    label_dataset(root, LIBERO_YAML, num_workers=1, progress=False)
+    return root
+
+
+def _dataset(root):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    return LeRobotDataset("local/libero_tiny", root=root)
+
+
+def test_training_reads_sidecar_labels_by_index(labelled_root):
+    from lerobot_temporalflow.data.label_store import LabelStore
+
+    ds = _dataset(labelled_root)
+    policy, pre, _ = make_policy_and_processors(ds.meta, history_camera="observation.images.image")
+    assert isinstance(policy.label_lookup, SidecarLabels)
+    batch = pre(training_batch(ds, policy.config, indices=(5, 19, 30, 37)))
+    assert "observation.temporal_flow.8" not in batch
+    arrays = LabelStore.open(labelled_root).arrays()
+    for rho in (8, 15):
+        flow, mask = policy.label_lookup(batch["index"], rho)
+        idx = batch["index"].numpy()
+        assert np.array_equal(flow.numpy(), arrays[f"flow_{rho}"][idx])
+        assert np.array_equal(mask.numpy(), arrays[f"mask_{rho}"][idx].astype(np.float32))
+    loss, info = policy.forward(batch)
+    assert torch.isfinite(loss) and info["flow_valid_fraction"] > 0
+
+
+def test_stale_sidecar_is_refused_at_startup(labelled_root, tmp_path):
+    import shutil
+
+    from tests.data.data_fixtures import rewrite_column
+
+    root = tmp_path / "copy"
+    shutil.copytree(labelled_root, root)
+    rewrite_column(root, "observation.joint_pos", lambda q: q + 0.1)  # the robot moved differently: labels stale
+    with pytest.raises(Exception, match="stale flow labels"):
+        make_policy_and_processors(_dataset(root).meta, history_camera="observation.images.image")
+
+
+def test_history_frames_get_exactly_pi05s_image_preprocessing(tiny_dataset):
+    policy, pre, _ = make_policy_and_processors(tiny_dataset.meta)
+    batch = pre(training_batch(tiny_dataset, policy.config, indices=(20,)))
+    current, _ = policy._split_history_camera(batch)
+    images, _ = policy._preprocess_images(current)  # pi05's own path for V0
+    head = list(policy.config.image_features).index(HEAD)
+    assert torch.equal(to_siglip_input(batch[HEAD][:, -1], policy.config.image_resolution), images[head])
