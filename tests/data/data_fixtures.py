@@ -20,10 +20,15 @@ def make_libero_like_dataset(root: Path, lengths=EPISODE_LENGTHS, seed=0):
         "observation.state": {"dtype": "float32", "shape": (8,), "names": None},
         "observation.joint_pos": {"dtype": "float32", "shape": (7,), "names": None},
         "action": {"dtype": "float32", "shape": (7,), "names": None},
+        # per-frame base->camera (row-major 4x4): here the static agentview pose, to exercise extrinsics_key
+        "observation.cam_pose": {"dtype": "float32", "shape": (16,), "names": None},
     }
     ds = LeRobotDataset.create(repo_id="local/libero_tiny", fps=10, features=features, root=root, use_videos=False)
+    import yaml
+
     rng = np.random.default_rng(seed)
     img = np.zeros((256, 256, 3), np.uint8)
+    pose = np.asarray(yaml.safe_load(LIBERO_YAML.read_text())["camera"]["T_cam_from_base"], np.float32).reshape(16)
     for n in lengths:
         q = PANDA_HOME + np.cumsum(rng.normal(0, 0.04, (n, 7)), 0)
         g = np.clip(0.02 + np.cumsum(rng.normal(0, 0.003, n)), 0.0, 0.04)
@@ -31,7 +36,7 @@ def make_libero_like_dataset(root: Path, lengths=EPISODE_LENGTHS, seed=0):
             state = np.r_[np.zeros(6), g[t], -g[t]].astype(np.float32)
             ds.add_frame({"observation.images.image": img, "observation.state": state,
                           "observation.joint_pos": q[t].astype(np.float32),
-                          "action": np.zeros(7, np.float32), "task": "reach"})
+                          "action": np.zeros(7, np.float32), "observation.cam_pose": pose, "task": "reach"})
         ds.save_episode()
     ds.finalize()
     return root

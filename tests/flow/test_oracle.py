@@ -88,3 +88,31 @@ def test_labels_match_mujoco_oracle(which, panda, so101):
     assert agree >= 0.99, agree
     assert dflow.mean() <= 0.05, dflow.mean()
     assert np.percentile(dflow, 99) <= 1.0, np.percentile(dflow, 99)
+
+
+@pytest.mark.slow
+def test_moving_camera_matches_mujoco_oracle(panda):
+    """Per-frame extrinsics (a head/wrist-like camera): the target render and projection use the camera at t."""
+    rng = np.random.default_rng(3)
+    orc, sample = _panda_case(panda, rng)
+    agree, dflow = [], []
+    for _ in range(PAIRS):
+        eye, target, qs, qt = sample()
+        eye_t = np.asarray(eye) + rng.normal(0, 0.05, 3)
+        target_t = np.asarray(target) + rng.normal(0, 0.03, 3)
+        f = 112 / np.tan(np.deg2rad(45) / 2)
+        K = np.array([[f, 0, 112], [0, f, 112], [0, 0, 1]])
+        orc.set_camera(eye, look_at_mj(eye, target), 45)
+        fs = orc.frame(qs)
+        cam_s = Camera(K, 224, 224, orc.T_cam_from_base(qs))
+        orc.set_camera(eye_t, look_at_mj(eye_t, target_t), 45)
+        ft = orc.frame(qt)
+        cam_t = Camera(K, 224, 224, orc.T_cam_from_base(qt))
+        ref_flow, ref_mask, _ = orc.pool(*orc.pixel_flow_frames(fs, ft))
+        out = compute_flow_labels(panda, cam_s, qs[None], qt[None], cam_tgt=cam_t)
+        agree.append(out.mask[0] == ref_mask)
+        both = out.mask[0] & ref_mask
+        dflow.append(np.abs(out.flow[0][both] - ref_flow[both]).ravel() * 224)
+    agree, dflow = np.concatenate(agree).mean(), np.concatenate(dflow)
+    assert len(dflow) > 100 and agree >= 0.99
+    assert dflow.mean() <= 0.05 and np.percentile(dflow, 99) <= 1.0
