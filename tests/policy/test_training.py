@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from tests.policy.tiny import make_policy_and_processors, training_batch
+from tests.policy.tiny import make_dataset, make_policy_and_processors, training_batch
 
 VENV_BIN = Path(sys.executable).parent
 
@@ -56,13 +56,15 @@ def test_lerobot_train_cli_runs_temporalflow(tiny_dataset, tmp_path):
     assert "flow_loss" in res.stdout + res.stderr or "loss" in res.stdout + res.stderr
 
 
-def test_overfits_one_episode_action_and_flow_losses_fall_by_half(tiny_dataset):
-    policy, pre, _ = make_policy_and_processors(tiny_dataset.meta)
-    batch = pre(training_batch(tiny_dataset, policy.config, indices=tuple(range(8, 24, 2))))
-    opt = torch.optim.AdamW(policy.parameters(), lr=2e-3)
+def test_overfits_one_episode_action_and_flow_losses_fall_by_half(tmp_path):
+    # one short episode, head camera only and a short prompt: the smallest sequence the architecture allows
+    ds = make_dataset(tmp_path / "one", episodes=1, length=20, wrist=False)
+    policy, pre, _ = make_policy_and_processors(ds.meta, tokenizer_max_length=40)
+    batch = pre(training_batch(ds, policy.config, indices=(9, 13, 16, 19)))
+    opt = torch.optim.AdamW(policy.parameters(), lr=3e-3)
     policy.train()
     history = []
-    for _ in range(40):
+    for _ in range(25):
         torch.manual_seed(0)  # same noise and time every step: memorize one batch
         loss, info = policy.forward(batch)
         opt.zero_grad()

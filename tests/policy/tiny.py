@@ -23,15 +23,16 @@ def synthetic_flow(ep: int, frame: int, rho: int) -> tuple[np.ndarray, np.ndarra
     return flow.astype(np.float32), mask.astype(np.float32)
 
 
-def make_dataset(root, episodes=2, length=24, with_labels=True, image_hw=(60, 80), fps=10, seed=0):
+def make_dataset(root, episodes=2, length=24, with_labels=True, image_hw=(60, 80), fps=10, seed=0, wrist=True):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     features = {
         HEAD: {"dtype": "image", "shape": (*image_hw, 3), "names": ["height", "width", "channels"]},
-        WRIST: {"dtype": "image", "shape": (32, 32, 3), "names": ["height", "width", "channels"]},
         "observation.state": {"dtype": "float32", "shape": (STATE_DIM,), "names": [f"j{i}" for i in range(STATE_DIM)]},
         "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": [f"j{i}" for i in range(ACTION_DIM)]},
     }
+    if wrist:
+        features[WRIST] = {"dtype": "image", "shape": (32, 32, 3), "names": ["height", "width", "channels"]}
     if with_labels:
         features.update({k: {**v, "shape": tuple(v["shape"])} for k, v in flow_label_features().items()})
     ds = LeRobotDataset.create(repo_id="local/tiny", fps=fps, features=features, root=root, use_videos=False)
@@ -45,11 +46,12 @@ def make_dataset(root, episodes=2, length=24, with_labels=True, image_hw=(60, 80
             img[..., 2] = 40 * ep
             frame = {
                 HEAD: img,
-                WRIST: rng.integers(0, 255, (32, 32, 3), dtype=np.uint8),
                 "observation.state": np.full(STATE_DIM, t / length, dtype=np.float32) + ep * 0.1,
                 "action": np.sin(np.arange(ACTION_DIM) + t / 3.0).astype(np.float32),
                 "task": "push the square",
             }
+            if wrist:
+                frame[WRIST] = rng.integers(0, 255, (32, 32, 3), dtype=np.uint8)
             if with_labels:
                 for rho in (8, 15):
                     f, m = synthetic_flow(ep, t, rho)
