@@ -46,8 +46,10 @@ class LabelSummary:
     store: Path | None
 
     def __str__(self):
-        cov = ", ".join(f"rho={r}: {v:.4f}" for r, v in self.mean_coverage.items())
-        val = ", ".join(f"rho={r}: {v:.2%}" for r, v in self.valid_patch_fraction.items())
+        cov = ", ".join(f"rho={r}: {v:.4f}" for r, v in sorted(self.mean_coverage.items(), key=lambda kv: int(kv[0])))
+        val = ", ".join(
+            f"rho={r}: {v:.2%}" for r, v in sorted(self.valid_patch_fraction.items(), key=lambda kv: int(kv[0]))
+        )
         return (
             f"{self.frames} frames in {self.episodes} episodes ({self.labelled_episodes} labelled now) | "
             f"mean coverage {cov} | valid patches {val} (masked: the rest) | non-finite joint frames "

@@ -63,3 +63,15 @@ def test_per_frame_extrinsics_column_equals_the_static_camera(labelled_reference
     d = np.abs(np.asarray(got["flow_8"])[both] - np.asarray(ref["flow_8"])[both]) * 224
     assert d.mean() < 1e-3 and d.max() < 0.1  # at most a silhouette pixel or two differs
     assert LabelStore.open(dataset_copy).manifest["source_keys"][-1] == "observation.cam_pose"
+
+
+def test_shipped_urdf_embodiment_sees_its_arm():
+    from data_fixtures import REPO
+
+    from lerobot_temporalflow.flow import compute_flow_labels
+
+    emb = Embodiment.load(REPO / "configs" / "embodiments" / "so101_front.yaml")
+    assert emb.robot.joint_names == ["shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper"]
+    q = np.zeros((1, 6))
+    out = compute_flow_labels(emb.robot, emb.camera(), q, q + 0.05)
+    assert out.mask.sum() >= 10 and np.abs(out.flow[out.mask]).max() > 0

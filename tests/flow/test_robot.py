@@ -84,3 +84,13 @@ def test_fingerprint_changes_with_geometry(toy_urdf):
     assert RobotModel.from_urdf(toy_urdf).fingerprint() == a
     toy_urdf.write_text(toy_urdf.read_text().replace('xyz="0 0.2 0"', 'xyz="0 0.21 0"'))
     assert RobotModel.from_urdf(toy_urdf).fingerprint() != a
+
+
+def test_mjcf_with_missing_mesh_names_the_file(tmp_path):
+    xml = tmp_path / "arm.xml"
+    xml.write_text(
+        '<mujoco><asset><mesh name="m" file="nowhere.stl"/></asset><worldbody><body name="base">'
+        '<geom type="mesh" mesh="m" group="1"/></body></worldbody></mujoco>'
+    )
+    with pytest.raises(ValueError, match=r"arm.xml: MuJoCo could not compile it: .*nowhere.stl"):
+        RobotModel.from_mjcf(xml)
