@@ -1,18 +1,4 @@
-import os
-
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
-os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
-os.environ.setdefault("WANDB_MODE", "disabled")
-
 import pytest
-
-from tests.policy.tiny import make_dataset
-
-
-@pytest.fixture(scope="session")
-def tiny_dataset(tmp_path_factory):
-    """2 episodes x 24 frames (tests/policy's builder): the recorded episodes fed step by step."""
-    return make_dataset(tmp_path_factory.mktemp("ds") / "tiny")
 
 
 @pytest.fixture(scope="session")
