@@ -11,7 +11,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from lerobot.policies.common.vla_utils import resize_with_pad_torch
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
@@ -20,6 +19,7 @@ from torch import Tensor
 
 from .configuration_temporalflow import TemporalFlowConfig
 from .constants import FLOW_GRID, flow_key, flow_mask_key
+from .flow.policy_plane import ImageTransform, transform_image
 from .inference.history_cache import HistoryCache
 from .temporal import group_names, masked_flow_loss
 from .temporal_model import History, TemporalFlowPytorch
@@ -31,12 +31,11 @@ _LOADING_CHECKPOINT = contextvars.ContextVar("temporalflow_loading_checkpoint", 
 
 
 def to_siglip_input(img: Tensor, resolution: tuple[int, int]) -> Tensor:
-    """(B, C, H, W) in [0, 1] -> (B, C, 224, 224) in [-1, 1]: PI05Policy._preprocess_images for one image
-    (modeling_pi05.py:975-996: resize-with-pad to the policy plane, then [0,1] -> [-1,1])."""
-    img = img.to(torch.float32).permute(0, 2, 3, 1)  # (B, C, H, W) -> (B, H, W, C)
-    if tuple(img.shape[1:3]) != tuple(resolution):
-        img = resize_with_pad_torch(img, *resolution)
-    return (img * 2.0 - 1.0).permute(0, 3, 1, 2)  # (B, H, W, C) -> (B, C, H, W)
+    """(B, C, H, W) in [0, 1] -> (B, C, 224, 224) in [-1, 1], as PI05Policy._preprocess_images does for one image
+    (modeling_pi05.py:975-996). The resize is the policy-plane mapping the flow labels are computed on
+    (flow.policy_plane.transform_image), so history pixels and label patches line up by construction."""
+    plane = transform_image(img.to(torch.float32), ImageTransform(size=resolution[0]))
+    return plane * 2.0 - 1.0
 
 
 class TemporalFlowPolicy(PI05Policy):
