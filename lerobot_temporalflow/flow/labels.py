@@ -41,9 +41,10 @@ class FlowLabels:
 
 
 @numba.njit(cache=True, nogil=True)
-def _pair_flow(link_s, xl_s, link_t, xl_t, P_s, P_t, x0, y0, x1, y1, size, patch, max_res2, znear, fsum, cnt):
-    for py in range(y0, y1):
-        for px in range(x0, x1):
+def _pair_flow(link_s, xl_s, link_t, xl_t, P_s, P_t, x0, y0, x1, y1, rx0, ry0, rx1, ry1, size, patch, max_res2,
+               znear, fsum, cnt):
+    for py in range(ry0, ry1):
+        for px in range(rx0, rx1):
             l = link_s[py, px]
             if l < 0:
                 continue
@@ -89,9 +90,10 @@ def pair_flow(
     fsum = np.zeros((G, G, 2))
     cnt = np.zeros((G, G), np.int64)
     x0, y0, x1, y1 = valid
+    sx0, sy0, sx1, sy1 = src.bbox  # only source robot pixels carry flow; the target lookup stays in `valid`
     _pair_flow(
-        src.link, src.xl, tgt.link, tgt.xl, P_src, P_tgt, x0, y0, x1, y1, float(size), params.patch,
-        params.max_residual_m**2, znear, fsum, cnt,
+        src.link, src.xl, tgt.link, tgt.xl, P_src, P_tgt, x0, y0, x1, y1, max(x0, sx0), max(y0, sy0), min(x1, sx1),
+        min(y1, sy1), float(size), params.patch, params.max_residual_m**2, znear, fsum, cnt,
     )
     # eq. (patchflow): masked arithmetic mean over V_k
     flow = np.where(cnt[..., None] > 0, fsum / np.maximum(cnt, 1)[..., None], 0.0)

@@ -43,35 +43,42 @@ def _project_vertices(verts, vlink, link_P, sx, sy, sw, ipix):
 
 
 @numba.njit(cache=True, nogil=True)
-def _rasterize(faces, sx, sy, sw, ipix, x0, y0, x1, y1, front_sign, cull, znear, depth, fid):
+def _candidates(faces, ipix, sw, znear, out):
+    """Branch-free first pass: indices of faces whose bbox holds a pixel centre and that lie in front of the camera.
+    Most triangles at 224² are sub-pixel; a compacting loop without branches rejects them ~2x faster."""
+    n = 0
     for f in range(faces.shape[0]):
         a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-        ia0, ib0, ic0 = ipix[a, 0], ipix[b, 0], ipix[c, 0]
-        if ia0 == ib0 and ib0 == ic0:
-            continue
-        ia1, ib1, ic1 = ipix[a, 1], ipix[b, 1], ipix[c, 1]
-        if ia1 == ib1 and ib1 == ic1:
-            continue
-        wa, wb, wc = sw[a], sw[b], sw[c]
-        if wa <= znear or wb <= znear or wc <= znear:
-            continue  # near-plane clipping is not implemented: such triangles are dropped (documented limitation)
-        # pixel centres (i + 0.5) inside the bbox, from the floors above, clamped to the image-content rectangle
-        ix0 = max(min(ia0, ib0, ic0) + 1, x0)
-        ix1 = min(max(ia0, ib0, ic0), x1 - 1)
-        if ix0 > ix1:
-            continue
-        iy0 = max(min(ia1, ib1, ic1) + 1, y0)
-        iy1 = min(max(ia1, ib1, ic1), y1 - 1)
-        if iy0 > iy1:
-            continue
+        k = not ((ipix[a, 0] == ipix[b, 0]) & (ipix[b, 0] == ipix[c, 0]))
+        k &= not ((ipix[a, 1] == ipix[b, 1]) & (ipix[b, 1] == ipix[c, 1]))
+        # near-plane clipping is not implemented: triangles touching z <= znear are dropped (documented limitation)
+        k &= (sw[a] > znear) & (sw[b] > znear) & (sw[c] > znear)
+        out[n] = f
+        n += k
+    return n
+
+
+@numba.njit(cache=True, nogil=True)
+def _rasterize(faces, sx, sy, sw, ipix, x0, y0, x1, y1, front_sign, cull, znear, depth, fid, cand):
+    n = _candidates(faces, ipix, sw, znear, cand)
+    for j in range(n):
+        f = cand[j]
+        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
         ax, ay, bx, by, cx, cy = sx[a], sy[a], sx[b], sy[b], sx[c], sy[c]
         area = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
-        if area == 0.0:
+        if area == 0.0 or (cull and area * front_sign <= 0.0):
             continue
-        if cull and area * front_sign <= 0.0:
+        # pixel centres (i + 0.5) inside the bbox, from the floors of _project_vertices, clamped to the content rect
+        ia0, ib0, ic0 = ipix[a, 0], ipix[b, 0], ipix[c, 0]
+        ia1, ib1, ic1 = ipix[a, 1], ipix[b, 1], ipix[c, 1]
+        ix0 = max(min(ia0, ib0, ic0) + 1, x0)
+        ix1 = min(max(ia0, ib0, ic0), x1 - 1)
+        iy0 = max(min(ia1, ib1, ic1) + 1, y0)
+        iy1 = min(max(ia1, ib1, ic1), y1 - 1)
+        if ix0 > ix1 or iy0 > iy1:
             continue
         inv = 1.0 / area
-        ia, ib, ic = 1.0 / wa, 1.0 / wb, 1.0 / wc
+        ia, ib, ic = 1.0 / sw[a], 1.0 / sw[b], 1.0 / sw[c]
         for py in range(iy0, iy1 + 1):
             fy = py + 0.5
             for px in range(ix0, ix1 + 1):
@@ -93,7 +100,9 @@ def _rasterize(faces, sx, sy, sw, ipix, x0, y0, x1, y1, front_sign, cull, znear,
 
 @numba.njit(cache=True, nogil=True)
 def _resolve(faces, verts, vlink, sx, sy, sw, fid, link, xl):
+    """Per pixel: owning link and the exact surface point (link frame); returns the robot pixels' bbox."""
     H, W = fid.shape
+    bx0, by0, bx1, by1 = W, H, 0, 0
     for py in range(H):
         fy = py + 0.5
         for px in range(W):
@@ -112,15 +121,19 @@ def _resolve(faces, verts, vlink, sx, sy, sw, fid, link, xl):
             for k in range(3):
                 xl[py, px, k] = (e0 * verts[a, k] + e1 * verts[b, k] + e2 * verts[c, k]) / s
             link[py, px] = vlink[a]
+            bx0, by0, bx1, by1 = min(bx0, px), min(by0, py), max(bx1, px + 1), max(by1, py + 1)
+    return bx0, by0, bx1, by1
 
 
 @dataclass
 class RenderBuffers:
-    """link (S, S) int32, -1 = background; xl (S, S, 3) float64 surface point in its link's frame; depth (S, S)."""
+    """link (S, S) int32, -1 = background; xl (S, S, 3) float64 surface point in its link's frame; depth (S, S);
+    bbox (x0, y0, x1, y1) of the robot pixels (empty when x0 >= x1)."""
 
     link: np.ndarray
     xl: np.ndarray
     depth: np.ndarray
+    bbox: tuple = (0, 0, 0, 0)
 
 
 class Renderer:
@@ -136,6 +149,7 @@ class Renderer:
         n = len(self.verts)
         self._sx, self._sy, self._sw = np.empty(n), np.empty(n), np.empty(n)
         self._ipix = np.empty((n, 2), np.int32)
+        self._cand = np.empty(len(self.faces), np.int64)
 
     def link_projections(self, P: np.ndarray, T_links: np.ndarray) -> np.ndarray:
         """(3, 4) base->plane and (L, 4, 4) base<-link -> (L, 3, 4) link->plane."""
@@ -153,9 +167,10 @@ class Renderer:
         front_sign = 1.0 if mirrored else -1.0
         x0, y0, x1, y1 = valid
         _rasterize(
-            self.faces, self._sx, self._sy, self._sw, self._ipix, x0, y0, x1, y1, front_sign, self.cull, znear, out.depth, fid
+            self.faces, self._sx, self._sy, self._sw, self._ipix, x0, y0, x1, y1, front_sign, self.cull, znear,
+            out.depth, fid, self._cand,
         )
-        _resolve(self.faces, self.verts, self.vlink, self._sx, self._sy, self._sw, fid, out.link, out.xl)
+        out.bbox = _resolve(self.faces, self.verts, self.vlink, self._sx, self._sy, self._sw, fid, out.link, out.xl)
         return out
 
     def render_camera(self, cam: Camera, T_links: np.ndarray, frame: int = 0, out: RenderBuffers | None = None):
