@@ -114,5 +114,7 @@ def test_moving_camera_matches_mujoco_oracle(panda):
         both = out.mask[0] & ref_mask
         dflow.append(np.abs(out.flow[0][both] - ref_flow[both]).ravel() * 224)
     agree, dflow = np.concatenate(agree).mean(), np.concatenate(dflow)
+    print(f"moving camera: mask agreement {agree:.4%}, |dflow| mean {dflow.mean():.5f} px, "
+          f"p99 {np.percentile(dflow, 99):.4f} px over {len(dflow)} patches")
     assert len(dflow) > 100 and agree >= 0.99
     assert dflow.mean() <= 0.05 and np.percentile(dflow, 99) <= 1.0
