@@ -268,6 +268,13 @@ def label_so101_dataset(root, embodiment_yaml=None, **kwargs):
     return label_dataset(root, yaml_path, **kwargs)
 
 
+def quickstart(out="outputs/quickstart_so101", **kwargs) -> dict:
+    """Record, label, train the tiny full model, lerobot-eval, flow picture, report.md (see so101_runs.quickstart)."""
+    from lerobot_temporalflow.sim.so101_runs import quickstart as _quickstart
+
+    return _quickstart(out, **kwargs)
+
+
 # ----------------------------------------------------------------------------------------------- CLI
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m lerobot_temporalflow.sim.so101", description=__doc__.split("\n\n")[0])
@@ -285,9 +292,9 @@ def main(argv=None):
     c.add_argument("--image-size", type=int, default=IMAGE_SIZE)
     q = sub.add_parser("quickstart", help="record, label, train, eval, draw (see quickstart())")
     q.add_argument("--out", type=Path, default=Path("outputs/quickstart_so101"))
-    q.add_argument("--episodes", type=int, default=16)
-    q.add_argument("--steps", type=int, default=300)
-    q.add_argument("--eval-episodes", type=int, default=2)
+    q.add_argument("--episodes", type=int, default=12)
+    q.add_argument("--steps", type=int, default=100)
+    q.add_argument("--eval-episodes", type=int, default=1)
     a = p.parse_args(argv)
     if a.cmd == "record":
         rep = record_so101_dataset(a.root, a.num_episodes, a.seed, image_size=a.image_size,
@@ -300,8 +307,6 @@ def main(argv=None):
         print(embodiment_yaml_text(front_camera_calibration(env.model, a.image_size, a.image_size)), end="")
         env.close()
     else:
-        from lerobot_temporalflow.sim.so101_runs import quickstart
-
         quickstart(a.out, episodes=a.episodes, steps=a.steps, eval_episodes=a.eval_episodes)
 
 

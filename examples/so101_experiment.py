@@ -1,0 +1,98 @@
+"""SO-101 pick-and-place, where history decides: pi05 (history_mode=none) vs multi_frame vs TemporalFlow (queries).
+
+Same scripted demonstrations, same training budget (steps, batch, lr, seed) and the same lerobot-eval seeds for all
+three tiny models; reports success with a 95 % Wilson interval and the offline action loss on held-out episodes.
+
+    python examples/so101_experiment.py                       # defaults: 50 demos, 2000 steps, 50 eval episodes
+    python examples/so101_experiment.py --train-episodes 20 --steps 80 --eval-episodes 10   # ~40 min on 2 CPU cores
+
+Writes outputs/so101_experiment/report.md (the markdown table, also printed) and results.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import time
+from pathlib import Path
+
+from lerobot_temporalflow.sim.so101 import label_so101_dataset, record_so101_dataset
+from lerobot_temporalflow.sim.so101_runs import evaluate, offline_action_loss, train
+
+MODELS = {  # row name -> history_mode (tiny preset for all)
+    "pi05 (none)": "none",
+    "multi_frame": "multi_frame",
+    "TemporalFlow (queries)": "queries",
+}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", type=Path, default=Path("outputs/so101_experiment"))
+    p.add_argument("--train-episodes", type=int, default=50)
+    p.add_argument("--heldout-episodes", type=int, default=5)
+    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--lr", type=float, default=5e-4, help="from scratch, the tiny backbone needs more than pi05's 2.5e-5")
+    p.add_argument("--eval-episodes", type=int, default=50)
+    p.add_argument("--episode-length", type=int, default=100, help="eval step limit (the demos take 44-55 steps)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--eval-seed", type=int, default=100_000)
+    p.add_argument("--models", nargs="*", default=list(MODELS), choices=list(MODELS))
+    p.add_argument("--reuse-data", action="store_true", help="keep recorded/labelled datasets from a previous run")
+    a = p.parse_args(argv)
+    out = a.out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+
+    train_root, held_root = out / "data" / "so101_train", out / "data" / "so101_heldout"
+    rec = {}
+    for root, n, seed in ((train_root, a.train_episodes, a.seed), (held_root, a.heldout_episodes, a.seed + 1)):
+        if a.reuse_data and (root / "temporal_flow" / "manifest.json").is_file():
+            continue
+        t = time.perf_counter()
+        r = record_so101_dataset(root, n, seed, overwrite=True)  # different seeds: held-out scenes are new
+        label_so101_dataset(root, num_workers=2)
+        rec[root.name] = {"report": str(r), "seconds": time.perf_counter() - t, "success_rate": r.success_rate}
+        print(r)
+
+    rows = []
+    for name in a.models:
+        mode = MODELS[name]
+        run = out / "runs" / mode
+        shutil.rmtree(run, ignore_errors=True)
+        tr = train(train_root, run, history_mode=mode, steps=a.steps, batch_size=a.batch_size, seed=a.seed, lr=a.lr,
+                   extra=["--policy.scheduler_decay_lr=1e-5"])
+        loss = offline_action_loss(tr["checkpoint"], held_root, seed=a.seed)
+        ev = evaluate(tr["checkpoint"], out / "eval" / mode, n_episodes=a.eval_episodes, seed=a.eval_seed,
+                      episode_length=a.episode_length)
+        last = tr["losses"][-1] if tr["losses"] else {}
+        rows.append({"model": name, "history_mode": mode, **ev, "heldout_action_loss": loss,
+                     "train_loss_last": last.get("loss"), "train_s": tr["train_s"], "checkpoint": tr["checkpoint"]})
+        print(rows[-1])
+        (out / "results.json").write_text(json.dumps({"args": vars(a) | {"out": str(out)}, "recording": rec,
+                                                      "rows": rows}, indent=1, default=str))
+
+    lines = [
+        "# SO-101 pick-and-place: does history help?", "",
+        f"Tiny presets, {a.train_episodes} scripted demos ({a.heldout_episodes} held out), {a.steps} steps x batch "
+        f"{a.batch_size}, lr {a.lr}, seed {a.seed}; lerobot-eval --env.type=so101_pickplace, {a.eval_episodes} "
+        f"episodes (seeds from {a.eval_seed}), {a.episode_length}-step limit. Total wall "
+        f"{(time.perf_counter() - t_start) / 60:.1f} min.", "",
+        "| model | success | 95 % Wilson | held-out action loss | last train loss | train s |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lo, hi = r["wilson95"]
+        lines.append(f"| {r['model']} | {r['successes']}/{r['n']} ({100 * r['success_rate']:.0f} %) | "
+                     f"[{100 * lo:.0f}, {100 * hi:.0f}] % | {r['heldout_action_loss']:.4f} | "
+                     f"{r['train_loss_last'] if r['train_loss_last'] is not None else float('nan'):.4f} | "
+                     f"{r['train_s']:.0f} |")
+    text = "\n".join(lines) + "\n"
+    (out / "report.md").write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
