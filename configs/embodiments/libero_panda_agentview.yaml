@@ -1,5 +1,7 @@
 # LIBERO (tabletop scenes: libero_spatial / libero_goal / libero_10 kitchen+tabletop) Panda, agentview camera, as the
 # LeRobot LIBERO datasets store it (256x256, raw MuJoCo render rotated 180°).
+# Other scene classes place camera and base differently: *_floor (libero_object), *_living_room and *_study
+# (parts of libero_10), or *_column (per-frame extrinsics column, for datasets that mix scene classes).
 name: libero_panda_agentview
 
 robot:

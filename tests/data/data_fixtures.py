@@ -21,7 +21,7 @@ def make_libero_like_dataset(root: Path, lengths=EPISODE_LENGTHS, seed=0):
         "observation.joint_pos": {"dtype": "float32", "shape": (7,), "names": None},
         "action": {"dtype": "float32", "shape": (7,), "names": None},
         # per-frame base->camera (row-major 4x4): here the static agentview pose, to exercise extrinsics_key
-        "observation.cam_pose": {"dtype": "float32", "shape": (16,), "names": None},
+        "labels.T_agentview_from_base": {"dtype": "float32", "shape": (16,), "names": None},
     }
     ds = LeRobotDataset.create(repo_id="local/libero_tiny", fps=10, features=features, root=root, use_videos=False)
     import yaml
@@ -36,7 +36,7 @@ def make_libero_like_dataset(root: Path, lengths=EPISODE_LENGTHS, seed=0):
             state = np.r_[np.zeros(6), g[t], -g[t]].astype(np.float32)
             ds.add_frame({"observation.images.image": img, "observation.state": state,
                           "observation.joint_pos": q[t].astype(np.float32),
-                          "action": np.zeros(7, np.float32), "observation.cam_pose": pose, "task": "reach"})
+                          "action": np.zeros(7, np.float32), "labels.T_agentview_from_base": pose, "task": "reach"})
         ds.save_episode()
     ds.finalize()
     return root

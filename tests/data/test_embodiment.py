@@ -51,7 +51,7 @@ def test_camera_resolution_must_match_the_stored_frames(tmp_path):
 def test_per_frame_extrinsics_column_equals_the_static_camera(labelled_reference, dataset_copy, tmp_path):
     raw = yaml.safe_load(LIBERO_YAML.read_text())
     raw["camera"].pop("T_cam_from_base")
-    raw["camera"]["extrinsics_key"] = "observation.cam_pose"
+    raw["camera"]["extrinsics_key"] = "labels.T_agentview_from_base"
     p = tmp_path / "moving.yaml"
     p.write_text(yaml.safe_dump(raw))
     label_dataset(dataset_copy, p, num_workers=1, progress=False)
@@ -62,7 +62,7 @@ def test_per_frame_extrinsics_column_equals_the_static_camera(labelled_reference
     both = np.asarray(got["mask_8"]) & np.asarray(ref["mask_8"])
     d = np.abs(np.asarray(got["flow_8"])[both] - np.asarray(ref["flow_8"])[both]) * 224
     assert d.mean() < 1e-3 and d.max() < 0.1  # at most a silhouette pixel or two differs
-    assert LabelStore.open(dataset_copy).manifest["source_keys"][-1] == "observation.cam_pose"
+    assert LabelStore.open(dataset_copy).manifest["source_keys"][-1] == "labels.T_agentview_from_base"
 
 
 def test_shipped_urdf_embodiment_sees_its_arm():

@@ -7,7 +7,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-YAML = Path(__file__).resolve().parents[2] / "configs" / "embodiments" / "libero_panda_agentview.yaml"
+EMB = Path(__file__).resolve().parents[2] / "configs" / "embodiments"
+# (suite, task id, embodiment): agentview and robot base poses differ per LIBERO scene class
+CASES = [
+    ("libero_spatial", 0, "libero_panda_agentview.yaml"),  # Libero_Tabletop_Manipulation
+    ("libero_object", 0, "libero_panda_agentview_floor.yaml"),  # Libero_Floor_Manipulation
+    ("libero_10", 0, "libero_panda_agentview_living_room.yaml"),  # Libero_Living_Room_Tabletop_Manipulation
+    ("libero_10", 5, "libero_panda_agentview_study.yaml"),  # Libero_Study_Tabletop_Manipulation
+]
 
 
 def _libero_assets():
@@ -24,7 +31,8 @@ def _libero_assets():
 
 @pytest.mark.slow
 @pytest.mark.skipif(_libero_assets() is None, reason="LIBERO assets not installed (set LIBERO_ASSETS)")
-def test_libero_embodiment_matches_the_running_env(tmp_path, monkeypatch):
+@pytest.mark.parametrize("suite,task,yaml_name", CASES)
+def test_libero_embodiment_matches_the_running_env(suite, task, yaml_name, tmp_path, monkeypatch):
     monkeypatch.setenv("LIBERO_CONFIG_PATH", str(tmp_path / "libero_cfg"))  # libero writes its config on import
     import libero.libero as L
 
@@ -38,12 +46,12 @@ def test_libero_embodiment_matches_the_running_env(tmp_path, monkeypatch):
     from lerobot_temporalflow.flow import Camera, ImageTransform
     from lerobot_temporalflow.flow.render import Renderer
 
-    cfg = make_env_config("libero", task="libero_spatial", task_ids=[0], observation_height=256, observation_width=256)
-    vec = make_env(cfg, n_envs=1)["libero_spatial"][0]
+    cfg = make_env_config("libero", task=suite, task_ids=[task], observation_height=256, observation_width=256)
+    vec = make_env(cfg, n_envs=1)[suite][task]
     obs, _ = vec.reset(seed=0)
     env = vec.envs[0]._env.env
     sim = env.sim
-    emb = Embodiment.load(YAML)
+    emb = Embodiment.load(EMB / yaml_name)
 
     # calibration: the yaml's numbers are the env's
     K = get_camera_intrinsic_matrix(sim, "agentview", 256, 256)

@@ -88,4 +88,4 @@ def test_camera_validation_names_the_problem():
     Ts = np.tile(np.eye(4), (5, 1, 1))
     Ts[3, :3, :3] *= 2
     with pytest.raises(ValueError, match="rotation at frame 3"):
-        check_rigid(Ts, "extrinsics column observation.cam_pose")
+        check_rigid(Ts, "extrinsics column labels.T_agentview_from_base")
