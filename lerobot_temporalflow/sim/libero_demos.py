@@ -17,9 +17,14 @@ LiberoProcessorStep):
 - `observation.state` (8): eef pos (3) + axis-angle of eef quat (3, LiberoProcessorStep's own conversion) + gripper
   qpos (2);
 - `action` (7): the command sent to the env;
-- outside `observation.*`, so no policy takes them as inputs: `labels.joint_pos` (7 arm angles, what the embodiment
-  YAML poses the robot with), `labels.T_eye_in_hand_from_base` (16, row-major base->wrist camera, OpenCV axes, for a
-  moving-camera embodiment) and `labels.stage` (index of the scripted stage).
+- `observation.joint_pos` (7 arm angles, robot_state.joints.pos): what the embodiment YAML poses the robot with.
+  It is an `observation.*` key, so LeRobot lists it among a policy's STATE input features; the temporalflow policy
+  (pi05) reads only `observation.state`, and `lerobot-eval` runs with it absent (examples/libero_end_to_end.py);
+- outside `observation.*`, so no policy takes them as inputs: `labels.T_agentview_from_base` and
+  `labels.T_eye_in_hand_from_base` (16 each, row-major base->camera, OpenCV axes; the agentview one is what
+  configs/embodiments/libero_panda_agentview_column.yaml reads, needed when a dataset mixes LIBERO scene classes,
+  whose camera and base poses differ, e.g. libero_spatial tabletop + libero_10 living room) and `labels.stage`
+  (index of the scripted stage).
 Episodes are written to a sibling temp dir and renamed, so `root` is either absent or complete.
 """
 
@@ -211,7 +216,8 @@ def dataset_features(size: int = IMAGE_SIZE, video: bool = False) -> dict:
         "observation.images.image2": dict(img),
         "observation.state": {"dtype": "float32", "shape": (8,), "names": STATE_NAMES},
         "action": {"dtype": "float32", "shape": (7,), "names": ACTION_NAMES},
-        "labels.joint_pos": {"dtype": "float32", "shape": (7,), "names": list(ARM_JOINTS)},
+        "observation.joint_pos": {"dtype": "float32", "shape": (7,), "names": list(ARM_JOINTS)},
+        "labels.T_agentview_from_base": {"dtype": "float32", "shape": (16,), "names": None},
         "labels.T_eye_in_hand_from_base": {"dtype": "float32", "shape": (16,), "names": None},
         "labels.stage": {"dtype": "int64", "shape": (1,), "names": ["stage"]},
     }
@@ -228,14 +234,16 @@ def _frame(obs: dict, env, axisangle) -> dict:
     b = sim.model.body_name2id(env.robots[0].robot_model.root_body)
     T_world_base = np.eye(4)
     T_world_base[:3, :3], T_world_base[:3, 3] = sim.data.body_xmat[b].reshape(3, 3), sim.data.body_xpos[b]
-    T_cam_base = np.linalg.inv(get_camera_extrinsic_matrix(sim, "robot0_eye_in_hand")) @ T_world_base
+    T_agent = np.linalg.inv(get_camera_extrinsic_matrix(sim, "agentview")) @ T_world_base
+    T_wrist = np.linalg.inv(get_camera_extrinsic_matrix(sim, "robot0_eye_in_hand")) @ T_world_base
     return {
         # LiberoProcessorStep flips H and W of the raw (bottom-up) render; the HF LIBERO datasets store the same
         "observation.images.image": np.ascontiguousarray(obs["pixels"]["image"][::-1, ::-1]),
         "observation.images.image2": np.ascontiguousarray(obs["pixels"]["image2"][::-1, ::-1]),
         "observation.state": np.r_[rs["eef"]["pos"], aa, rs["gripper"]["qpos"]].astype(np.float32),
-        "labels.joint_pos": np.asarray(rs["joints"]["pos"], dtype=np.float32),
-        "labels.T_eye_in_hand_from_base": T_cam_base.reshape(16).astype(np.float32),
+        "observation.joint_pos": np.asarray(rs["joints"]["pos"], dtype=np.float32),
+        "labels.T_agentview_from_base": T_agent.reshape(16).astype(np.float32),
+        "labels.T_eye_in_hand_from_base": T_wrist.reshape(16).astype(np.float32),
     }
 
 
@@ -335,6 +343,15 @@ def record(root, tasks=tuple(TASK_PLANS), num_episodes: int = 5, seed: int = 0, 
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return report
+
+
+def embodiment_for(tasks) -> Path:
+    """The embodiment file that labels a recording of `tasks`: the scene class's static-camera file when all tasks
+    share one, else the per-frame-extrinsics variant (the recorder stores `labels.T_agentview_from_base`)."""
+    from lerobot_temporalflow.sim.libero import EMBODIMENT_DIR, scene_embodiment
+
+    names = {scene_embodiment(*_parse_task(t)) for t in tasks}
+    return EMBODIMENT_DIR / (names.pop() if len(names) == 1 else "libero_panda_agentview_column.yaml")
 
 
 # ------------------------------------------------------------------------------------------------- CLI
