@@ -1,14 +1,17 @@
 """lerobot-temporalflow: TemporalFlow-VLA as a LeRobot plugin.
 
-Importing this package registers the ``temporalflow`` policy type (``--policy.type=temporalflow``) and installs the
-dataset hooks that load the history camera at its offsets (see ``dataset_hooks``).
+Importing this package registers the ``temporalflow`` policy type (``--policy.type=temporalflow``), the env types
+``temporalflow_toy`` and ``so101_pickplace``, and installs the dataset hooks that load the history camera at its
+offsets (see ``dataset_hooks``).
 """
 
 from . import dataset_hooks
 from .configuration_temporalflow import TemporalFlowConfig
 from .modeling_temporalflow import TemporalFlowPolicy
 from .processor_temporalflow import make_temporalflow_pre_post_processors
-from .sim import fake_env  # noqa: F401  registers --env.type=temporalflow_toy (CI's fast env for lerobot-eval)
+# Env types for lerobot-eval: temporalflow_toy (CI's fast env) and so101_pickplace (SO-101 with a visible goal; its
+# simulator package is imported only when the env is built).
+from .sim import fake_env, so101_env  # noqa: F401
 
 dataset_hooks.install()
 

@@ -163,7 +163,7 @@ def offline_action_loss(checkpoint: Path, dataset_root: Path, *, max_frames: int
 
 # ----------------------------------------------------------------------------------------------- quickstart
 def quickstart(out="outputs/quickstart_so101", *, episodes: int = 12, steps: int = 100, eval_episodes: int = 1,
-               seed: int = 0, lr: float = 5e-4) -> dict:
+               seed: int = 0, lr: float = 5e-4, batch_size: int = 8) -> dict:
     """Record `episodes` demos, label them, train the tiny full model `steps` steps, lerobot-eval `eval_episodes`,
     draw observation.temporal_flow.8 over a frame, write report.md. Every stage is timed."""
     from lerobot_temporalflow.sim.so101 import label_so101_dataset, record_so101_dataset
@@ -183,7 +183,7 @@ def quickstart(out="outputs/quickstart_so101", *, episodes: int = 12, steps: int
         import shutil
 
         shutil.rmtree(run_dir)
-    tr = train(out / "dataset", run_dir, history_mode="queries", steps=steps, seed=seed, lr=lr,
+    tr = train(out / "dataset", run_dir, history_mode="queries", steps=steps, seed=seed, lr=lr, batch_size=batch_size,
                extra=["--policy.scheduler_decay_lr=1e-5"])
     times["train"] = time.perf_counter() - t
     t = time.perf_counter()

@@ -1,0 +1,1 @@
+"""Pictures: flow-field arrows over frames."""
