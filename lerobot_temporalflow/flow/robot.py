@@ -210,6 +210,29 @@ def robosuite_robot_xml(robot: str = "Panda", gripper: str | None = "PandaGrippe
     return arm.get_xml()
 
 
+class _LinkMeshes:
+    """Concatenates posed visual meshes into one vertex/face buffer; link ids in first-seen order."""
+
+    def __init__(self):
+        self.links: list = []
+        self._verts, self._vlink, self._faces, self._nv = [], [], [], 0
+
+    def add(self, link, V: np.ndarray, F: np.ndarray) -> None:
+        if link not in self.links:
+            self.links.append(link)
+        self._verts.append(V)
+        self._vlink.append(np.full(len(V), self.links.index(link), np.int32))
+        self._faces.append(F + self._nv)
+        self._nv += len(V)
+
+    def __bool__(self) -> bool:
+        return bool(self._verts)
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """vertices (V, 3) float64, vertex_link (V,) int32, faces (F, 3) int32."""
+        return (np.concatenate(self._verts).astype(np.float64), np.concatenate(self._vlink),
+                np.concatenate(self._faces).astype(np.int32))
+
 # ----------------------------------------------------------------------------------------------------- MJCF impl
 def _model_from_mj(m, src: str, base_body: str | None, visual_groups: tuple) -> RobotModel:
     import mujoco
@@ -254,24 +277,18 @@ def _model_from_mj(m, src: str, base_body: str | None, visual_groups: tuple) -> 
     hinge = int(mujoco.mjtJoint.mjJNT_HINGE)
 
     # geometry: visual geoms of the subtree, expressed in their body frame
-    verts, vlink, faces, link_bodies = [], [], [], []
-    nv = 0
+    meshes = _LinkMeshes()  # links are MuJoCo body ids
     for g in range(m.ngeom):
         b = int(m.geom_bodyid[g])
         if not in_tree[b] or int(m.geom_group[g]) not in visual_groups:
             continue
         V, F = weld(*_mj_geom_mesh(m, g, src))
         Tg = make_T(quat_matrix(m.geom_quat[g]), m.geom_pos[g])
-        V = V @ Tg[:3, :3].T + Tg[:3, 3]
-        if b not in link_bodies:
-            link_bodies.append(b)
-        verts.append(V)
-        vlink.append(np.full(len(V), link_bodies.index(b), np.int32))
-        faces.append(F + nv)
-        nv += len(V)
-    if not verts:
+        meshes.add(b, V @ Tg[:3, :3].T + Tg[:3, 3], F)
+    if not meshes:
         raise ValueError(f"MJCF {src}: no geoms of groups {visual_groups} under the base body")
     link_pos = {b: i for i, b in enumerate(bodies)}
+    link_bodies = meshes.links
     link_idx = np.array([link_pos[b] for b in link_bodies])
 
     def fk(q: np.ndarray) -> np.ndarray:
@@ -291,12 +308,13 @@ def _model_from_mj(m, src: str, base_body: str | None, visual_groups: tuple) -> 
             T[i] = Tb
         return np.ascontiguousarray(np.swapaxes(T[link_idx], 0, 1))  # (L, N, 4, 4) -> (N, L, 4, 4)
 
+    vertices, vertex_link, faces = meshes.arrays()
     return RobotModel(
         joint_names=joint_names,
         link_names=[m.body(b).name for b in link_bodies],
-        vertices=np.concatenate(verts).astype(np.float64),
-        vertex_link=np.concatenate(vlink),
-        faces=np.concatenate(faces).astype(np.int32),
+        vertices=vertices,
+        vertex_link=vertex_link,
+        faces=faces,
         _fk=fk,
         source=src,
     )
@@ -444,23 +462,17 @@ def _load_urdf(urdf_path: Path, package_dirs) -> RobotModel:
         return mult * base + off
 
     # geometry: every <visual> of every link
-    verts, vlink, faces, link_names = [], [], [], []
-    nv = 0
+    meshes = _LinkMeshes()  # links are URDF link names
     for link in root.findall("link"):
         lname = link.get("name")
         for k, vis in enumerate(link.findall("visual")):
             what = f"URDF {urdf_path}: link {lname!r} visual #{k}"
             V, F = weld(*_urdf_visual_mesh(vis, urdf_path, package_dirs, what))
             To = _origin(vis)
-            V = V @ To[:3, :3].T + To[:3, 3]
-            if lname not in link_names:
-                link_names.append(lname)
-            verts.append(V)
-            vlink.append(np.full(len(V), link_names.index(lname), np.int32))
-            faces.append(F + nv)
-            nv += len(V)
-    if not verts:
+            meshes.add(lname, V @ To[:3, :3].T + To[:3, 3], F)
+    if not meshes:
         raise ValueError(f"URDF {urdf_path}: no <visual> geometry")
+    link_names = meshes.links
     frame_names = chain.get_frame_names(exclude_fixed=False)
     missing = [n for n in link_names if n not in frame_names]
     if missing:
@@ -475,12 +487,13 @@ def _load_urdf(urdf_path: Path, package_dirs) -> RobotModel:
             T = chain.forward_kinematics_tensor(torch.from_numpy(th))  # (num_frames, N, 4, 4)
         return np.ascontiguousarray(T[frame_idx].numpy().swapaxes(0, 1))  # (L, N, 4, 4) -> (N, L, 4, 4)
 
+    vertices, vertex_link, faces = meshes.arrays()
     return RobotModel(
         joint_names=joint_names,
         link_names=link_names,
-        vertices=np.concatenate(verts),
-        vertex_link=np.concatenate(vlink),
-        faces=np.concatenate(faces).astype(np.int32),
+        vertices=vertices,
+        vertex_link=vertex_link,
+        faces=faces,
         _fk=fk,
         source=str(urdf_path),
     )
