@@ -53,8 +53,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--task", default="libero_spatial:0", help="a scripted task (sim/libero_demos.TASK_PLANS)")
     ap.add_argument("--episodes", type=int, default=4)
     ap.add_argument("--seed", type=int, default=10, help="first init state of the demos; eval uses init state 0..")
-    ap.add_argument("--steps", type=int, default=300)
-    ap.add_argument("--batch-size", type=int, default=8)
+    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--batch-size", type=int, default=4)
+    ap.add_argument("--lr", type=float, default=5e-4, help="the paper recipe's 2.5e-5 with 1000 warm-up steps does not move in 100")
+    ap.add_argument("--reuse-dataset", action="store_true", help="keep --out/dataset (and its labels) from an earlier run")
     ap.add_argument("--eval-episodes", type=int, default=1)
     ap.add_argument("--eval-length", type=int, default=None, help="env steps per eval episode (default: LeRobot's suite max)")
     a = ap.parse_args(argv)
@@ -72,14 +74,18 @@ def main(argv=None) -> dict:
 
     t = time.perf_counter()
     ds_root = out / "dataset"
-    rec = record(ds_root, (a.task,), a.episodes, a.seed, overwrite=True)
+    if a.reuse_dataset and (ds_root / "meta" / "libero_recording.json").is_file():
+        rec_meta = json.loads((ds_root / "meta" / "libero_recording.json").read_text())
+        task_rep = rec_meta["tasks"][a.task]
+    else:
+        task_rep = record(ds_root, (a.task,), a.episodes, a.seed, overwrite=True).tasks[a.task]
     times["record"] = time.perf_counter() - t
 
     from lerobot_temporalflow.data.labelling import label_dataset
 
     t = time.perf_counter()
     emb_yaml = embodiment_for((a.task,))  # camera/base pose depend on the task's LIBERO scene class
-    lab = label_dataset(ds_root, emb_yaml, num_workers=1, overwrite=True)
+    lab = label_dataset(ds_root, emb_yaml, num_workers=1, overwrite=not a.reuse_dataset)
     times["label"] = time.perf_counter() - t
 
     run_dir = out / "train"
@@ -91,7 +97,9 @@ def main(argv=None) -> dict:
         "--policy.push_to_hub=false", "--policy.chunk_size=16", "--policy.n_action_steps=16",
         "--policy.tokenizer_max_length=64", f"--steps={a.steps}", f"--batch_size={a.batch_size}", "--num_workers=0",
         f"--save_freq={a.steps}", f"--log_freq={max(1, a.steps // 10)}", "--env_eval_freq=0", "--wandb.enable=false",
-        f"--output_dir={run_dir}", f"--job_name={run_dir.name}",
+        f"--output_dir={run_dir}", f"--job_name={run_dir.name}", f"--policy.optimizer_lr={a.lr}",
+        f"--policy.scheduler_warmup_steps={max(1, a.steps // 10)}", f"--policy.scheduler_decay_steps={a.steps}",
+        f"--policy.scheduler_decay_lr={a.lr / 10}",
     ], train_log)
     ckpt = run_dir / "checkpoints" / "last" / "pretrained_model"
 
@@ -116,7 +124,6 @@ def main(argv=None) -> dict:
     times["total"] = sum(times.values())
 
     tr = losses(train_log)
-    task_rep = rec.tasks[a.task]
     result = {
         "out": str(out), "task": a.task, "times_s": {k: round(v, 1) for k, v in times.items()},
         "scripted": {"attempts": task_rep["attempts"], "successes": task_rep["successes"],
@@ -129,7 +136,7 @@ def main(argv=None) -> dict:
     }
     lines = [
         f"# LIBERO end to end ({a.task})", "",
-        f"- demos: {a.episodes} scripted episodes ({result['frames']} frames), scripted success "
+        f"- demos: {len(task_rep['episode_init_states'])} scripted episodes ({result['frames']} frames), scripted success "
         f"{task_rep['successes']}/{task_rep['attempts']}, init states {task_rep['episode_init_states']} -> `{ds_root}`",
         f"- labels: `{ds_root}` sidecar ({emb_yaml.name})",
         f"- train: tiny preset, {a.steps} steps, batch {a.batch_size}; first {tr[0] if tr else '-'}; last {tr[-1] if tr else '-'}",

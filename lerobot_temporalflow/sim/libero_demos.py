@@ -258,12 +258,13 @@ class RecordingReport:
 
 def record(root, tasks=tuple(TASK_PLANS), num_episodes: int = 5, seed: int = 0, *, video: bool = False,
            keep_failures: bool = False, overwrite: bool = False, progress: bool = True, repo_id: str | None = None,
-           max_attempts: int | None = None) -> RecordingReport:
+           max_attempts: int | None = None, max_steps: int | None = None) -> RecordingReport:
     """`num_episodes` successful scripted episodes per task into a new LeRobotDataset v3 at `root`.
 
     Attempts walk init states seed, seed+1, ... (mod 50) and stop after `max_attempts` (default 2 * num_episodes)
     per task; failed attempts are dropped unless keep_failures, and every attempt's outcome is in
-    meta/libero_recording.json."""
+    meta/libero_recording.json. max_steps caps an episode (default: LeRobot's suite limit, e.g. 280 for
+    libero_spatial); a capped unfinished episode is a failure."""
     ensure_setup()
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.processor.env_processor import LiberoProcessorStep
@@ -302,7 +303,7 @@ def record(root, tasks=tuple(TASK_PLANS), num_episodes: int = 5, seed: int = 0, 
                 renv = robosuite_env(env)
                 lang = env.task_description
                 pol, frames, ok = WaypointPolicy(TASK_PLANS[task]), [], False
-                for _ in range(env._max_episode_steps):
+                for _ in range(min(env._max_episode_steps, max_steps or env._max_episode_steps)):
                     a, stage = pol(renv)
                     f = _frame(obs, renv, axisangle)
                     obs, _, term, _, info = env.step(a)

@@ -200,11 +200,14 @@ def test_record_writes_a_lerobot_v3_dataset_the_embodiment_reads(tmp_path):
     from lerobot_temporalflow.sim.libero_demos import record
 
     root = tmp_path / "demos"
-    rep = record(root, ("libero_spatial:0",), num_episodes=1, seed=3, progress=False)
-    assert rep.num_episodes == 1 and rep.tasks["libero_spatial:0"]["attempt_success"] == [True]
+    # 12 frames of one episode (the full ~100-step episode renders 2 cameras per step: too slow for CI; success of
+    # the same policy on the same physics is test_scripted_policy_solves_both_tasks_physics_only)
+    rep = record(root, ("libero_spatial:0",), num_episodes=1, seed=3, progress=False, keep_failures=True,
+                 max_attempts=1, max_steps=12)
+    assert rep.num_episodes == 1 and rep.tasks["libero_spatial:0"]["attempt_steps"] == [12]
     assert not any(p.name.startswith(".demos.tmp") for p in tmp_path.iterdir())
     ds = LeRobotDataset("local/demos", root=root)
-    assert ds.meta.info["codebase_version"] == "v3.0" and ds.fps == 20 and ds.num_episodes == 1
+    assert ds.meta.info["codebase_version"] == "v3.0" and ds.fps == 20 and ds.num_episodes == 1 and len(ds) == 12
     assert ds.meta.tasks.index.tolist() == ["pick up the black bowl between the plate and the ramekin and place it on the plate"]
     item = ds[0]
     assert item["observation.images.image"].shape == (3, 256, 256) and item["observation.state"].shape == (8,)
