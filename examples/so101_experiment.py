@@ -74,9 +74,13 @@ def main(argv=None):
         (out / "results.json").write_text(json.dumps({"args": vars(a) | {"out": str(out)}, "recording": rec,
                                                       "rows": rows}, indent=1, default=str))
 
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    # Count what was used, not what was asked for: --reuse-data keeps the datasets of an earlier run.
+    n_train, n_held = (LeRobotDatasetMetadata(f"local/{r.name}", root=r).total_episodes for r in (train_root, held_root))
     lines = [
         "# SO-101 pick-and-place: does history help?", "",
-        f"Tiny presets, {a.train_episodes} scripted demos ({a.heldout_episodes} held out), {a.steps} steps x batch "
+        f"Tiny presets, {n_train} scripted training demos + {n_held} held out, {a.steps} steps x batch "
         f"{a.batch_size}, lr {a.lr}, seed {a.seed}; lerobot-eval --env.type=so101_pickplace, {a.eval_episodes} "
         f"episodes (seeds from {a.eval_seed}), {a.episode_length}-step limit. Total wall "
         f"{(time.perf_counter() - t_start) / 60:.1f} min.", "",
