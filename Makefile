@@ -11,8 +11,10 @@ export WANDB_MODE ?= disabled
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 export OPENBLAS_NUM_THREADS ?= 1
+# LIBERO reads this once, at import, and would otherwise write ~/.libero/config.yaml.
+export LIBERO_CONFIG_PATH ?= $(abspath $(VENV))/etc/libero
 
-.PHONY: venv test quickstart bench clean
+.PHONY: venv test quickstart libero-setup libero-quickstart bench clean
 
 $(VENV)/.installed: pyproject.toml
 	@test -n "$(PYTHON)" || (echo "Python 3.12 not found: set PYTHON=/path/to/python3.12" && exit 1)
@@ -28,6 +30,13 @@ test: venv
 
 quickstart: venv
 	$(PY) examples/quickstart.py
+
+# LIBERO end to end (slower than the SO-101 quickstart: LIBERO renders at 2-4 steps/s on CPU).
+libero-setup: venv
+	$(PY) -m lerobot_temporalflow.sim.libero setup
+
+libero-quickstart: libero-setup
+	$(PY) examples/libero_end_to_end.py --out outputs/libero_e2e
 
 bench: venv
 	$(PY) benchmarks/train_step.py

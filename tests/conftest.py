@@ -1,4 +1,5 @@
 import os
+import sys
 
 # one BLAS/OpenMP thread: the 2-core CI box is shared, and threaded BLAS on small matmuls is 10-25x slower under
 # contention (notes/flow-label-rendering §6)
@@ -6,6 +7,8 @@ for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_
     os.environ.setdefault(_v, "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+# LIBERO writes ~/.libero/config.yaml on first import unless this is set: keep it in the venv (sim/libero.py's default).
+os.environ.setdefault("LIBERO_CONFIG_PATH", os.path.join(sys.prefix, "etc", "libero"))
 # Offline by construction: nothing here may reach a model/dataset hub.
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")

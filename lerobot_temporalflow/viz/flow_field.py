@@ -58,7 +58,6 @@ def draw_dataset_flow(dataset_root, out_png, *, rho: int = 8, frame: int | None 
         raise ValueError(f"{store.dir} has labels for intervals {store.intervals}, not {rho}")
     emb = store.manifest["embodiment"]  # the labels' own camera and image ops, whatever YAML is on disk now
     camera_key = camera_key or emb["camera_key"]
-    ops = tuple(emb["config"]["image_ops"])
     flow, mask = arrays[f"flow_{rho}"], arrays[f"mask_{rho}"]
     if frame is None:
         frame = int(np.argmax(mask.reshape(len(mask), -1).sum(1)))
@@ -67,7 +66,9 @@ def draw_dataset_flow(dataset_root, out_png, *, rho: int = 8, frame: int | None 
     if src < 0 or ds[src]["episode_index"] != ds[frame]["episode_index"]:
         raise ValueError(f"frame {frame}: its source frame {src} is not in the same episode (no {rho}-step label)")
     img = ds[src][camera_key][None]  # (1, 3, H, W) float in [0, 1]
-    plane = transform_image(img, ImageTransform(ops))[0]  # (3, 224, 224)
+    # The stored frame already has the embodiment's image ops applied (they map the pinhole image to the dataset
+    # frame), so only the policy-plane resize remains: the same plane the labels live on.
+    plane = transform_image(img, ImageTransform(()))[0]  # (3, 224, 224)
     plane = (plane.clamp(0, 1) * 255).to(torch.uint8).permute(1, 2, 0).numpy()
     pic = draw_flow_field(plane, np.asarray(flow[frame]), np.asarray(mask[frame]), gain=gain)
     out_png = Path(out_png)
