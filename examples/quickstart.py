@@ -3,7 +3,8 @@
 SO-101 pick-and-place in MuJoCo (CPU-friendly): record scripted demonstrations as a LeRobotDataset v3, label them
 with robot-surface flow (configs/embodiments/so101_front.yaml), train the tiny TemporalFlow model with
 `lerobot-train --policy.type=temporalflow`, evaluate it with `lerobot-eval --env.type=so101_pickplace`, draw the
-flow field and write outputs/quickstart/report.md. About 15-20 minutes on a 2-core CPU.
+flow field and write outputs/quickstart/report.md. Measured on a quiet 2-core CPU with 200 steps: 5.3 min after
+install (record 34 s, label 5 s, train 249 s at 1.2 s/step, eval 28 s); 300 steps add ~2 min.
 
 LIBERO end to end (slower: LIBERO renders at 2-4 steps/s here): examples/libero_end_to_end.py.
 """
@@ -24,7 +25,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="outputs/quickstart")
     ap.add_argument("--episodes", type=int, default=12, help="scripted demonstrations to record")
-    ap.add_argument("--steps", type=int, default=200, help="lerobot-train steps of the tiny model")
+    ap.add_argument("--steps", type=int, default=300, help="lerobot-train steps of the tiny model")
     ap.add_argument("--batch-size", type=int, default=4)
     ap.add_argument("--eval-episodes", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
