@@ -224,7 +224,13 @@ class TemporalFlowPolicy(PI05Policy):
         """(group name of every prefix+suffix position, (B, T, T) bool may-attend matrix) that forward uses."""
         images, img_masks, tokens, masks, history = self._model_inputs(batch)
         if self.config.uses_history and history is None:
-            history = self._history_from_cache()
+            # A single-frame (inference) batch: the layout depends on token counts and padding only, so stand-in
+            # features suffice. Reading the cache here would advance its replan schedule and evict entries.
+            n_patch = self.model._num_image_tokens(images[0])
+            width = self.model.paligemma_with_expert.paligemma.config.text_config.hidden_size
+            n_hist = len(self.config.history_frame_offsets)
+            history = History(images[0].new_zeros(tokens.shape[0], n_hist, n_patch, width),
+                              torch.zeros(tokens.shape[0], n_hist, dtype=torch.bool, device=tokens.device))
         _, prefix_pad, prefix_groups = self.model.embed_temporal_prefix(images, img_masks, tokens, masks, history)
         groups, _, allowed = self.model.sequence_layout(prefix_pad, prefix_groups, self.config.chunk_size)
         return group_names(groups), allowed

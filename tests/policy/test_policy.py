@@ -76,6 +76,21 @@ def test_attention_layout_is_the_one_forward_uses(policy_bundle):
     assert not allowed[:, :, lang_cols][lang_pad[:, None, :].expand(-1, len(groups), -1)].any()
 
 
+def test_attention_layout_of_an_inference_batch_leaves_the_history_cache_alone(policy_bundle):
+    policy, _, _, batch = policy_bundle
+    policy.reset()
+    single = {**batch, HEAD: batch[HEAD][:, -1]}  # (B, C, H, W): what select_action receives
+    for _ in range(3):
+        policy.select_action(single)
+    cache = policy.history_cache
+    before = (cache.step, cache.next_replan, sorted(cache.frames))
+    groups, allowed = policy.attention_layout(single)
+    assert (cache.step, cache.next_replan, sorted(cache.frames)) == before
+    training_groups, training_allowed = policy.attention_layout(batch)
+    assert groups == training_groups and torch.equal(allowed, training_allowed)
+    policy.reset()
+
+
 def _perturb_history(batch):
     other = dict(batch)
     frames = batch[HEAD].clone()
