@@ -14,6 +14,7 @@ from .temporal.attention_layout import HISTORY_MODES
 
 MODEL_SIZES = ("full", "small", "tiny")
 HISTORY_CACHES = ("async", "naive")
+ATTENTION_KERNELS = ("block_sparse", "dense")
 PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"  # pi05's (gated) tokenizer, processor_pi05.py:139
 CHAR_TOKENIZER = "lerobot_temporalflow/char-tokenizer"  # built in code, needs no download (tokenization.py)
 
@@ -45,6 +46,11 @@ class TemporalFlowConfig(PI05Config):
     # Tokenizer name or local path. None: PaliGemma's for full size, the built-in char tokenizer otherwise.
     tokenizer_name: str | None = None
 
+    # Joint attention: block_sparse evaluates only the (row group, column group) blocks the layout allows
+    # (temporal/block_attention.py; the same values as dense up to float summation order); dense is pi05's eager
+    # kernel over the full masked matrix.
+    attention_kernel: str = "block_sparse"
+
     # Inference -------------------------------------------------------------------------------------------------
     # async: encode history frames in a background worker while the chunk executes; naive: 3 encodes per replan.
     history_cache: str = "async"
@@ -56,6 +62,8 @@ class TemporalFlowConfig(PI05Config):
         super().__post_init__()
         if self.history_mode not in HISTORY_MODES:
             raise ValueError(f"history_mode={self.history_mode!r}: expected one of {HISTORY_MODES}")
+        if self.attention_kernel not in ATTENTION_KERNELS:
+            raise ValueError(f"attention_kernel={self.attention_kernel!r}: expected one of {ATTENTION_KERNELS}")
         if self.model_size not in MODEL_SIZES:
             raise ValueError(f"model_size={self.model_size!r}: expected one of {MODEL_SIZES}")
         if self.history_cache not in HISTORY_CACHES:

@@ -19,6 +19,8 @@ from torch import Tensor, nn
 
 from .backbone import build_paligemma_with_expert
 from .temporal import FlowDecoder, TemporalTokens, TokenGroup, build_attention_mask
+from .temporal.block_attention import KERNEL_NAME, BlockPlan, block_sparse_attention, plan_blocks
+from .temporal.block_attention import install as install_block_attention
 
 HISTORY_GROUP = {0: TokenGroup.HISTORY_15, 1: TokenGroup.HISTORY_8}  # index in history_offsets -> group
 QUERY_GROUP = {0: TokenGroup.QUERY_15, 1: TokenGroup.QUERY_8}
@@ -63,6 +65,7 @@ class TemporalFlowPytorch(PI05Pytorch):
         if config.image_resolution[0] != config.image_resolution[1]:
             raise ValueError(f"PaliGemma expects a square image_resolution, got {config.image_resolution}")
         self.paligemma_with_expert = build_paligemma_with_expert(config)
+        install_block_attention()  # routes pi05's attention through the plan-aware kernel (eager without a plan)
         vlm_width = self.paligemma_with_expert.paligemma.config.text_config.hidden_size
         expert_width = self.paligemma_with_expert.gemma_expert.config.hidden_size
         self.action_in_proj = nn.Linear(config.max_action_dim, expert_width)
@@ -141,15 +144,20 @@ class TemporalFlowPytorch(PI05Pytorch):
         position_ids = torch.cumsum(pad_masks, dim=1) - 1  # appended tokens leave P_std's positions unchanged
         mask_4d = prepare_attention_masks_4d(allowed)
 
+        groups = torch.cat([prefix_groups, prefix_groups.new_full((suffix_embs.shape[1],), int(TokenGroup.ACTION))])
+        plan = self.attention_plan(groups, groups)
+
         def forward_func(prefix_embs, suffix_embs, mask_4d, position_ids, adarms_cond):
-            (prefix_out, suffix_out), _ = self.paligemma_with_expert.forward(
-                attention_mask=mask_4d,
-                position_ids=position_ids,
-                past_key_values=None,
-                inputs_embeds=[prefix_embs, suffix_embs],
-                use_cache=False,
-                adarms_cond=[None, adarms_cond],
-            )
+            # The plan is set inside the checkpointed function so a gradient-checkpointing recompute uses it too.
+            with block_sparse_attention(plan):
+                (prefix_out, suffix_out), _ = self.paligemma_with_expert.forward(
+                    attention_mask=mask_4d,
+                    position_ids=position_ids,
+                    past_key_values=None,
+                    inputs_embeds=[prefix_embs, suffix_embs],
+                    use_cache=False,
+                    adarms_cond=[None, adarms_cond],
+                )
             return prefix_out, suffix_out
 
         prefix_out, suffix_out = self._apply_checkpoint(
@@ -172,6 +180,12 @@ class TemporalFlowPytorch(PI05Pytorch):
             preds[rho] = self.temporal.decoders[f"flow_{rho}"](patches, query)
         return preds
 
+    def attention_plan(self, row_groups: Tensor, col_groups: Tensor) -> BlockPlan | None:
+        """The blocks of the layout the joint attention evaluates (temporal/block_attention.py); None: dense."""
+        if self.config.attention_kernel == "dense":
+            return None
+        return plan_blocks(row_groups, col_groups, self.config.history_mode)
+
     def _backbone_dtype(self) -> torch.dtype:
         return self.paligemma_with_expert.paligemma.model.language_model.layers[0].self_attn.q_proj.weight.dtype
 
@@ -183,14 +197,19 @@ class TemporalFlowPytorch(PI05Pytorch):
         )
         allowed = build_attention_mask(prefix_groups, prefix_pad_masks, self.config.history_mode)
         position_ids = torch.cumsum(prefix_pad_masks, dim=1) - 1
-        self.paligemma_with_expert.paligemma.model.language_model.config._attn_implementation = "eager"  # noqa: SLF001
-        (prefix_out, _), past_key_values = self.paligemma_with_expert.forward(
-            attention_mask=prepare_attention_masks_4d(allowed),
-            position_ids=position_ids,
-            past_key_values=None,
-            inputs_embeds=[prefix_embs, None],
-            use_cache=True,
-        )
+        plan = self.attention_plan(prefix_groups, prefix_groups)
+        with block_sparse_attention(plan):
+            # pi05 sets "eager" here (modeling_pi05.py sample_actions); the plan-aware kernel is eager without a plan.
+            self.paligemma_with_expert.paligemma.model.language_model.config._attn_implementation = (  # noqa: SLF001
+                KERNEL_NAME if plan is not None else "eager"
+            )
+            (prefix_out, _), past_key_values = self.paligemma_with_expert.forward(
+                attention_mask=prepare_attention_masks_4d(allowed),
+                position_ids=position_ids,
+                past_key_values=None,
+                inputs_embeds=[prefix_embs, None],
+                use_cache=True,
+            )
         return prefix_out, past_key_values, prefix_pad_masks, prefix_groups
 
     @torch.no_grad()
@@ -222,14 +241,19 @@ class TemporalFlowPytorch(PI05Pytorch):
         action_rows = allowed[:, -suffix_len:, :]  # (B, S, P+S): actions never read V8/V15
         prefix_offsets = torch.sum(prefix_pad_masks, dim=-1)[:, None]
         position_ids = prefix_offsets + torch.arange(suffix_len, device=x_t.device)[None]  # = training's cumsum
-        self.paligemma_with_expert.gemma_expert.model.config._attn_implementation = "eager"  # noqa: SLF001
-        outputs_embeds, _ = self.paligemma_with_expert.forward(
-            attention_mask=prepare_attention_masks_4d(action_rows),
-            position_ids=position_ids,
-            past_key_values=clone_past_key_values(past_key_values),
-            inputs_embeds=[None, suffix_embs],
-            use_cache=False,
-            adarms_cond=[None, adarms_cond],
+        groups = torch.cat([prefix_groups, prefix_groups.new_full((suffix_len,), int(TokenGroup.ACTION))])
+        plan = self.attention_plan(groups[-suffix_len:], groups)  # action rows over cached prefix + suffix keys
+        self.paligemma_with_expert.gemma_expert.model.config._attn_implementation = (  # noqa: SLF001
+            KERNEL_NAME if plan is not None else "eager"
         )
+        with block_sparse_attention(plan):
+            outputs_embeds, _ = self.paligemma_with_expert.forward(
+                attention_mask=prepare_attention_masks_4d(action_rows),
+                position_ids=position_ids,
+                past_key_values=clone_past_key_values(past_key_values),
+                inputs_embeds=[None, suffix_embs],
+                use_cache=False,
+                adarms_cond=[None, adarms_cond],
+            )
         suffix_out = outputs_embeds[1][:, -self.config.chunk_size :].to(torch.float32)
         return self.action_out_proj(suffix_out)

@@ -1,4 +1,5 @@
-"""The paper's model pieces in plain torch (no LeRobot imports): attention layout, temporal tokens, flow decoders."""
+"""The paper's model pieces in plain torch: attention layout (and its block-sparse evaluation), temporal tokens,
+flow decoders. LeRobot is imported only where block_attention.install() routes pi05's attention kernel."""
 
 from .attention_layout import GROUP_NAMES, HISTORY_MODES, TokenGroup, build_attention_mask, group_names
 from .flow_decoder import FlowDecoder, masked_flow_loss

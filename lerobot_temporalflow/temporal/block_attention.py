@@ -1,0 +1,180 @@
+"""Block-sparse evaluation of the directed attention layout: the same attention, without the masked-out products.
+
+Under the temporal layout most of the ``(T, T)`` may-attend matrix is false: P_std never reads the 514 appended
+tokens, each history frame reads only itself, and actions skip V8/V15. pi05's joint pass
+(``modeling_pi05.compute_layer_complete`` -> transformers' gemma ``eager_attention_forward``, modeling_gemma.py:210)
+still multiplies every query with every key and then adds -2.4e38 to the masked logits; at CPU widths that quadratic
+term is most of a training step. Given the token group of every position, the rows of one group only need the key
+columns their rule allows, so each block of rows is evaluated over those columns alone:
+
+    out[rows] = softmax(q[rows] k[cols]^T * scale + mask[rows, cols]) v[cols]
+
+This is the dense result re-ordered: a masked logit contributes exp(-2.4e38 - max) = 0 exactly to the dense softmax,
+so every row that reads at least one key gets the same value up to float summation order (and P_std's rows are
+computed from exactly pi05's keys). Rows that read nothing (padding) come out as the mean of their block's values
+instead of all values: nobody reads them (the padding columns are masked for every row).
+
+The plan is handed to the kernel through a context variable set around ``PaliGemmaWithExpertModel.forward``;
+without an active plan, or for attention calls whose lengths do not match it, the kernel is transformers' own.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import contextvars
+import functools
+import types
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .attention_layout import rule_matrix
+
+
+@dataclass(frozen=True)
+class AttentionBlock:
+    rows: slice  # contiguous query rows sharing one set of readable key columns
+    cols: slice | Tensor  # readable key columns: a slice when contiguous, else a (K,) long index
+
+
+@dataclass(frozen=True)
+class BlockPlan:
+    q_len: int
+    k_len: int
+    blocks: tuple[AttentionBlock, ...]
+
+    @property
+    def density(self) -> float:
+        """Fraction of the dense (q_len x k_len) logits the plan evaluates."""
+        n = sum((b.rows.stop - b.rows.start) * _num_cols(b.cols, self.k_len) for b in self.blocks)
+        return n / (self.q_len * self.k_len)
+
+
+def _num_cols(cols: slice | Tensor, k_len: int) -> int:
+    return len(range(*cols.indices(k_len))) if isinstance(cols, slice) else int(cols.numel())
+
+
+def plan_blocks(row_groups: Tensor, col_groups: Tensor, mode: str) -> BlockPlan:
+    """Plan for query positions with groups ``row_groups`` (Tq,) over keys with groups ``col_groups`` (Tk,).
+
+    The rows of a group read the columns whose group its rule allows (attention_layout._RULES); consecutive rows
+    with the same readable set form one block. Padding stays in the additive mask, which is sliced per block.
+    """
+    return _plan(tuple(row_groups.tolist()), tuple(col_groups.tolist()), mode, col_groups.device)
+
+
+@functools.lru_cache(maxsize=64)  # one layout per (cameras, token length, mode): planned once, not every step
+def _plan(row_groups: tuple[int, ...], col_groups: tuple[int, ...], mode: str, device) -> BlockPlan:
+    rule = rule_matrix(mode)
+    readable = rule[torch.tensor(row_groups)][:, torch.tensor(col_groups)]  # (Tq, Tk) bool, by group only
+    blocks, start = [], 0
+    for i in range(1, len(row_groups) + 1):
+        if i < len(row_groups) and row_groups[i] == row_groups[i - 1]:
+            continue  # same group, same readable columns
+        if i < len(row_groups) and torch.equal(readable[i], readable[start]):
+            continue  # e.g. V0 and L: both read P_std
+        idx = readable[start].nonzero().squeeze(-1)
+        if idx.numel() == 0:  # a group that reads nothing (no valid mode has one): evaluate it densely
+            idx = torch.arange(len(col_groups))
+        contiguous = int(idx[-1] - idx[0]) + 1 == idx.numel()
+        cols = slice(int(idx[0]), int(idx[-1]) + 1) if contiguous else idx.to(device)
+        blocks.append(AttentionBlock(slice(start, i), cols))
+        start = i
+    return BlockPlan(len(row_groups), len(col_groups), tuple(blocks))
+
+
+_ACTIVE_PLAN: contextvars.ContextVar[BlockPlan | None] = contextvars.ContextVar("temporalflow_block_plan", default=None)
+
+
+@contextlib.contextmanager
+def block_sparse_attention(plan: BlockPlan | None):
+    """Within this context pi05's joint attention evaluates ``plan``'s blocks only (None: dense, as pi05)."""
+    install()
+    token = _ACTIVE_PLAN.set(plan)
+    try:
+        yield
+    finally:
+        _ACTIVE_PLAN.reset(token)
+
+
+def _repeat_kv(x: Tensor, n_rep: int) -> Tensor:
+    # (B, H_kv, T, D) -> (B, H_kv * n_rep, T, D), as transformers' repeat_kv
+    if n_rep == 1:
+        return x
+    b, h, t, d = x.shape
+    return x[:, :, None].expand(b, h, n_rep, t, d).reshape(b, h * n_rep, t, d)
+
+
+def blockwise_attention(module, query, key, value, attention_mask, scaling, plan: BlockPlan, dropout: float = 0.0):
+    """eager_attention_forward (modeling_gemma.py:210) restricted to ``plan``'s blocks.
+
+    query (B, H, Tq, D), key/value (B, H_kv, Tk, D), attention_mask (B, 1, Tq, Tk) additive or None.
+    Returns (attn_output (B, Tq, H, D), None): the caller (compute_layer_complete) ignores the weights.
+    """
+    key = _repeat_kv(key, module.num_key_value_groups)
+    value = _repeat_kv(value, module.num_key_value_groups)
+    outputs = []
+    for block in plan.blocks:
+        q = query[:, :, block.rows]
+        if isinstance(block.cols, slice):
+            k, v = key[:, :, block.cols], value[:, :, block.cols]
+        else:
+            k, v = key.index_select(2, block.cols), value.index_select(2, block.cols)
+        weights = torch.matmul(q, k.transpose(2, 3)) * scaling  # (B, H, rows, cols)
+        if attention_mask is not None:
+            mask = attention_mask[:, :, block.rows]
+            mask = mask[..., block.cols] if isinstance(block.cols, slice) else mask.index_select(3, block.cols)
+            weights = weights + mask
+        weights = torch.nn.functional.softmax(weights, dim=-1, dtype=torch.float32).to(q.dtype)
+        weights = torch.nn.functional.dropout(weights, p=dropout, training=module.training)
+        outputs.append(torch.matmul(weights, v))  # (B, H, rows, D)
+    return torch.cat(outputs, dim=2).transpose(1, 2).contiguous(), None
+
+
+KERNEL_NAME = "temporalflow_block_sparse"  # transformers AttentionInterface name (GemmaAttention paths)
+
+
+def dispatch_attention(module, query, key, value, attention_mask, scaling=None, dropout=0.0, **kwargs):
+    """eager_attention_forward's signature; follows the active plan when its lengths match, else is eager."""
+    from transformers.models.gemma import modeling_gemma
+
+    plan = _ACTIVE_PLAN.get()
+    if scaling is None:
+        scaling = module.scaling
+    if plan is None or (query.shape[2], key.shape[2]) != (plan.q_len, plan.k_len):
+        return modeling_gemma.eager_attention_forward(
+            module, query, key, value, attention_mask, scaling, dropout=dropout, **kwargs
+        )
+    return blockwise_attention(module, query, key, value, attention_mask, scaling, plan, dropout=dropout)
+
+
+class _GemmaWithBlockAttention(types.ModuleType):
+    """Stands in for ``transformers.models.gemma.modeling_gemma`` inside modeling_pi05 only, whose joint layer
+    (compute_layer_complete, modeling_pi05.py:111) calls ``modeling_gemma.eager_attention_forward`` directly: every
+    attribute is the real module's except that one, which follows the active plan (and is eager without one)."""
+
+    def __init__(self, real: types.ModuleType):
+        super().__init__(real.__name__, real.__doc__)
+        self._real = real
+
+    def __getattr__(self, name):
+        return getattr(self._real, name)
+
+    eager_attention_forward = staticmethod(dispatch_attention)
+
+
+def install() -> None:
+    """Route pi05's attention through the plan-aware kernel (idempotent).
+
+    Two entries: the joint training layer calls ``modeling_gemma.eager_attention_forward`` by module attribute
+    (replaced for modeling_pi05 only), and the prefix-only / suffix-only passes run transformers' GemmaAttention,
+    which dispatches on ``config._attn_implementation`` through transformers' public AttentionInterface registry
+    (the caller sets ``KERNEL_NAME`` where pi05 sets "eager", modeling_pi05.py sample_actions).
+    """
+    from lerobot.policies.pi05 import modeling_pi05
+    from transformers import AttentionInterface
+
+    if not isinstance(modeling_pi05.modeling_gemma, _GemmaWithBlockAttention):
+        modeling_pi05.modeling_gemma = _GemmaWithBlockAttention(modeling_pi05.modeling_gemma)
+    AttentionInterface.register(KERNEL_NAME, dispatch_attention)  # a dict update: idempotent

@@ -1,0 +1,97 @@
+"""The block-sparse joint attention equals pi05's dense masked eager attention, and is what the policy runs."""
+
+import pytest
+import torch
+from transformers.models.gemma import modeling_gemma
+
+from lerobot_temporalflow.temporal import TokenGroup, build_attention_mask
+from lerobot_temporalflow.temporal import block_attention
+from lerobot_temporalflow.temporal.block_attention import blockwise_attention, plan_blocks
+from lerobot.policies.common.vla_utils import prepare_attention_masks_4d
+from tests.policy.tiny import make_policy_and_processors, training_batch
+
+G = TokenGroup
+
+
+def layout(mode, n_img=6, n_lang=4, n_hist=5, chunk=3):
+    groups = [G.IMAGE] * n_img + [G.LANGUAGE] * n_lang
+    if mode != "none":
+        groups += [G.HISTORY_15] * n_hist + [G.HISTORY_8] * n_hist
+    if mode in ("queries", "q8_only"):
+        groups += [G.QUERY_8]
+    if mode in ("queries", "q15_only"):
+        groups += [G.QUERY_15]
+    return torch.tensor([int(g) for g in groups + [G.ACTION] * chunk])
+
+
+class _Attn:  # what eager_attention_forward reads from the attention module
+    num_key_value_groups = 4
+    training = False
+
+
+def test_plan_of_the_queries_layout():
+    groups = layout("queries")
+    plan = plan_blocks(groups, groups, "queries")
+    rows = [(b.rows.start, b.rows.stop) for b in plan.blocks]
+    assert rows == [(0, 10), (10, 15), (15, 20), (20, 21), (21, 22), (22, 25)]  # P_std, V15, V8, q8, q15, actions
+    assert plan.blocks[0].cols == slice(0, 10)  # P_std reads exactly pi05's keys
+    assert plan.blocks[1].cols == slice(10, 15) and plan.blocks[2].cols == slice(15, 20)  # each frame itself
+    assert plan.blocks[3].cols.tolist() == list(range(10)) + list(range(15, 21))  # q8: L, V0, V8, q8
+    assert plan.blocks[5].cols.tolist() == list(range(10)) + [20, 21, 22, 23, 24]  # actions: never V8/V15
+    assert plan.density == pytest.approx((10 * 10 + 2 * 25 + 16 + 22 + 3 * 15) / 25**2)
+
+
+@pytest.mark.parametrize("mode", ["queries", "q8_only", "q15_only", "multi_frame", "none"])
+def test_blockwise_equals_dense_masked_eager_attention(mode):
+    groups = layout(mode)
+    t = len(groups)
+    pad = torch.ones(2, t, dtype=torch.bool)
+    pad[1, 8:10] = False  # padded language tokens in the second row
+    allowed = build_attention_mask(groups, pad, mode)
+    mask = prepare_attention_masks_4d(allowed)  # (B, 1, T, T), as the policy passes it
+    g = torch.Generator().manual_seed(0)
+    q, k, v = torch.randn(2, 8, t, 16, generator=g), torch.randn(2, 2, t, 16, generator=g), torch.randn(2, 2, t, 16, generator=g)
+    dense, _ = modeling_gemma.eager_attention_forward(_Attn(), q, k, v, mask, 0.25)
+    sparse, weights = blockwise_attention(_Attn(), q, k, v, mask, 0.25, plan_blocks(groups, groups, mode))
+    assert weights is None and sparse.shape == dense.shape == (2, t, 8, 16)
+    reads = allowed.any(-1)  # (B, T): rows that read something; padding rows are never read by anyone
+    torch.testing.assert_close(sparse[reads], dense[reads], rtol=0, atol=1e-6)
+    # Suffix-only queries over cached prefix + suffix keys (the denoising step).
+    suffix = slice(t - 3, t)
+    dense_s, _ = modeling_gemma.eager_attention_forward(_Attn(), q[:, :, suffix], k, v, mask[:, :, suffix], 0.25)
+    sparse_s, _ = blockwise_attention(_Attn(), q[:, :, suffix], k, v, mask[:, :, suffix], 0.25,
+                                      plan_blocks(groups[suffix], groups, mode))
+    torch.testing.assert_close(sparse_s, dense_s, rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("mode", ["queries", "multi_frame"])
+def test_policy_block_sparse_matches_dense_and_is_used(tiny_dataset, mode, monkeypatch):
+    runs = {}
+    for kernel in ("dense", "block_sparse"):
+        policy, pre, _ = make_policy_and_processors(tiny_dataset.meta, seed=3, history_mode=mode,
+                                                    attention_kernel=kernel)
+        batch = pre(training_batch(tiny_dataset, policy.config))
+        calls = []
+        real = block_attention.blockwise_attention
+        monkeypatch.setattr(block_attention, "blockwise_attention", lambda *a, **kw: calls.append(1) or real(*a, **kw))
+        policy.train()
+        torch.manual_seed(7)  # same noise and time draws
+        loss, info = policy.forward(batch)
+        loss.backward()
+        grads = {n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None}
+        policy.eval()
+        noise = torch.randn(4, policy.config.chunk_size, policy.config.max_action_dim, generator=torch.Generator().manual_seed(1))
+        actions = policy._predict_chunk(batch, noise=noise)
+        monkeypatch.undo()
+        runs[kernel] = (loss.detach(), info, grads, actions, len(calls))
+    (l_d, i_d, g_d, a_d, n_d), (l_s, i_s, g_s, a_s, n_s) = runs["dense"], runs["block_sparse"]
+    steps = policy.config.num_inference_steps  # denoising steps
+    # every layer (2) of the training pass, the prefix pass and each denoising step went through the plan
+    assert n_d == 0 and n_s == 2 * (1 + 1 + steps)
+    torch.testing.assert_close(l_s, l_d, rtol=0, atol=1e-5)
+    for key in ("action_loss", "flow_loss") if mode == "queries" else ("action_loss",):
+        assert abs(i_s[key] - i_d[key]) <= 1e-5, key
+    assert g_s.keys() == g_d.keys()
+    for n in g_d:
+        torch.testing.assert_close(g_s[n], g_d[n], rtol=1e-3, atol=1e-5, msg=n)
+    torch.testing.assert_close(a_s, a_d, rtol=0, atol=1e-5)
