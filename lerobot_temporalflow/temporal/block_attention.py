@@ -66,6 +66,13 @@ def plan_blocks(row_groups: Tensor, col_groups: Tensor, mode: str) -> BlockPlan:
 
 @functools.lru_cache(maxsize=64)  # one layout per (cameras, token length, mode): planned once, not every step
 def _plan(row_groups: tuple[int, ...], col_groups: tuple[int, ...], mode: str, device) -> BlockPlan:
+    # A cached index made under torch.inference_mode (lerobot-eval, select_action) could not be used by a later
+    # training forward ("Inference tensors cannot be saved for backward"): build it as an ordinary tensor.
+    with torch.inference_mode(False):
+        return _build_plan(row_groups, col_groups, mode, device)
+
+
+def _build_plan(row_groups: tuple[int, ...], col_groups: tuple[int, ...], mode: str, device) -> BlockPlan:
     rule = rule_matrix(mode)
     readable = rule[torch.tensor(row_groups)][:, torch.tensor(col_groups)]  # (Tq, Tk) bool, by group only
     blocks, start = [], 0

@@ -95,3 +95,17 @@ def test_policy_block_sparse_matches_dense_and_is_used(tiny_dataset, mode, monke
     for n in g_d:
         torch.testing.assert_close(g_s[n], g_d[n], rtol=1e-3, atol=1e-5, msg=n)
     torch.testing.assert_close(a_s, a_d, rtol=0, atol=1e-5)
+
+
+def test_a_plan_first_made_in_inference_mode_serves_a_training_backward():
+    groups = layout("queries")
+    groups = torch.cat([groups, torch.tensor([int(G.ACTION)])])  # a layout no other test plans
+    with torch.inference_mode():
+        plan = plan_blocks(groups, groups, "queries")  # cached here, as lerobot-eval would
+    assert plan_blocks(groups, groups, "queries") is plan
+    t = len(groups)
+    q, k, v = (torch.randn(1, h, t, 16, requires_grad=True) for h in (8, 2, 2))
+    mask = prepare_attention_masks_4d(build_attention_mask(groups, torch.ones(1, t, dtype=torch.bool), "queries"))
+    out, _ = blockwise_attention(_Attn(), q, k, v, mask, 0.25, plan)
+    out.sum().backward()
+    assert all(x.grad is not None and torch.isfinite(x.grad).all() for x in (q, k, v))
