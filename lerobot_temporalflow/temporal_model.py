@@ -140,11 +140,9 @@ class TemporalFlowPytorch(PI05Pytorch):
         if self._backbone_dtype() == torch.bfloat16:
             suffix_embs, prefix_embs = suffix_embs.to(torch.bfloat16), prefix_embs.to(torch.bfloat16)
 
-        _, pad_masks, allowed = self.sequence_layout(prefix_pad_masks, prefix_groups, suffix_embs.shape[1])
+        groups, pad_masks, allowed = self.sequence_layout(prefix_pad_masks, prefix_groups, suffix_embs.shape[1])
         position_ids = torch.cumsum(pad_masks, dim=1) - 1  # appended tokens leave P_std's positions unchanged
         mask_4d = prepare_attention_masks_4d(allowed)
-
-        groups = torch.cat([prefix_groups, prefix_groups.new_full((suffix_embs.shape[1],), int(TokenGroup.ACTION))])
         plan = self.attention_plan(groups, groups)
 
         def forward_func(prefix_embs, suffix_embs, mask_4d, position_ids, adarms_cond):
@@ -197,12 +195,9 @@ class TemporalFlowPytorch(PI05Pytorch):
         )
         allowed = build_attention_mask(prefix_groups, prefix_pad_masks, self.config.history_mode)
         position_ids = torch.cumsum(prefix_pad_masks, dim=1) - 1
-        plan = self.attention_plan(prefix_groups, prefix_groups)
-        with block_sparse_attention(plan):
-            # pi05 sets "eager" here (modeling_pi05.py sample_actions); the plan-aware kernel is eager without a plan.
-            self.paligemma_with_expert.paligemma.model.language_model.config._attn_implementation = (  # noqa: SLF001
-                KERNEL_NAME if plan is not None else "eager"
-            )
+        # pi05 sets "eager" here (modeling_pi05.py sample_actions); the plan-aware kernel is eager without a plan.
+        self.paligemma_with_expert.paligemma.model.language_model.config._attn_implementation = KERNEL_NAME  # noqa: SLF001
+        with block_sparse_attention(self.attention_plan(prefix_groups, prefix_groups)):
             (prefix_out, _), past_key_values = self.paligemma_with_expert.forward(
                 attention_mask=prepare_attention_masks_4d(allowed),
                 position_ids=position_ids,
@@ -237,16 +232,13 @@ class TemporalFlowPytorch(PI05Pytorch):
         """One Euler step's velocity (PI05Pytorch.denoise_step) with the action rows of the shared layout."""
         suffix_embs, _, _, adarms_cond = self.embed_suffix(x_t, timestep)
         suffix_len = suffix_embs.shape[1]
-        _, _, allowed = self.sequence_layout(prefix_pad_masks, prefix_groups, suffix_len)
+        groups, _, allowed = self.sequence_layout(prefix_pad_masks, prefix_groups, suffix_len)
         action_rows = allowed[:, -suffix_len:, :]  # (B, S, P+S): actions never read V8/V15
         prefix_offsets = torch.sum(prefix_pad_masks, dim=-1)[:, None]
         position_ids = prefix_offsets + torch.arange(suffix_len, device=x_t.device)[None]  # = training's cumsum
-        groups = torch.cat([prefix_groups, prefix_groups.new_full((suffix_len,), int(TokenGroup.ACTION))])
-        plan = self.attention_plan(groups[-suffix_len:], groups)  # action rows over cached prefix + suffix keys
-        self.paligemma_with_expert.gemma_expert.model.config._attn_implementation = (  # noqa: SLF001
-            KERNEL_NAME if plan is not None else "eager"
-        )
-        with block_sparse_attention(plan):
+        self.paligemma_with_expert.gemma_expert.model.config._attn_implementation = KERNEL_NAME  # noqa: SLF001
+        # action rows over the cached prefix + suffix keys
+        with block_sparse_attention(self.attention_plan(groups[-suffix_len:], groups)):
             outputs_embeds, _ = self.paligemma_with_expert.forward(
                 attention_mask=prepare_attention_masks_4d(action_rows),
                 position_ids=position_ids,

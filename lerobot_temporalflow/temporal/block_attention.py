@@ -139,6 +139,7 @@ def blockwise_attention(module, query, key, value, attention_mask, scaling, plan
     return torch.cat(outputs, dim=2).transpose(1, 2).contiguous(), None
 
 
+_INSTALLED = False
 KERNEL_NAME = "temporalflow_block_sparse"  # transformers AttentionInterface name (GemmaAttention paths)
 
 
@@ -179,9 +180,13 @@ def install() -> None:
     which dispatches on ``config._attn_implementation`` through transformers' public AttentionInterface registry
     (the caller sets ``KERNEL_NAME`` where pi05 sets "eager", modeling_pi05.py sample_actions).
     """
+    global _INSTALLED
+    if _INSTALLED:  # entered on every forward and denoising step: nothing to redo
+        return
     from lerobot.policies.pi05 import modeling_pi05
     from transformers import AttentionInterface
 
     if not isinstance(modeling_pi05.modeling_gemma, _GemmaWithBlockAttention):
         modeling_pi05.modeling_gemma = _GemmaWithBlockAttention(modeling_pi05.modeling_gemma)
-    AttentionInterface.register(KERNEL_NAME, dispatch_attention)  # a dict update: idempotent
+    AttentionInterface.register(KERNEL_NAME, dispatch_attention)
+    _INSTALLED = True
