@@ -32,14 +32,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from lerobot_temporalflow.data.label_store import atomic_directory
 from lerobot_temporalflow.sim.libero import ensure_setup, task_bddl
 
 FPS = 20  # LIBERO's control_freq; lerobot's LiberoEnv config fps (must match robosuite's 20 Hz)
@@ -277,15 +276,10 @@ def record(root, tasks=tuple(TASK_PLANS), num_episodes: int = 5, seed: int = 0, 
     for t in tasks:
         _parse_task(t)
     root = Path(root).expanduser().resolve()
-    if root.exists() and not overwrite:
-        raise FileExistsError(f"{root} exists; pass overwrite=True (--overwrite) to replace it")
     max_attempts = max_attempts or 2 * num_episodes
-    tmp = root.parent / f".{root.name}.tmp-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    root.parent.mkdir(parents=True, exist_ok=True)
     axisangle = LiberoProcessorStep()._quat2axisangle  # the exact conversion lerobot-eval applies
     report = RecordingReport(str(root))
-    try:
+    with atomic_directory(root, overwrite) as tmp:
         ds = LeRobotDataset.create(repo_id=repo_id or f"local/{root.name}", fps=FPS, root=tmp, robot_type="panda",
                                    features=dataset_features(IMAGE_SIZE, video), use_videos=video)
         bar = tqdm(total=num_episodes * len(tasks), unit="ep", desc=f"libero demos {root.name}", disable=not progress)
@@ -338,11 +332,6 @@ def record(root, tasks=tuple(TASK_PLANS), num_episodes: int = 5, seed: int = 0, 
             {**asdict(report), "seed": seed, "fps": FPS, "plans": {t: [asdict(p) for p in TASK_PLANS[t]] for t in tasks},
              "conventions": "images raw[::-1, ::-1] (LiberoProcessorStep); state eef pos + axis-angle + gripper qpos; "
                             "labels.* are not policy inputs"}, indent=1))
-        if root.exists():
-            shutil.rmtree(root)
-        os.replace(tmp, root)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return report
 
 
