@@ -14,9 +14,7 @@ import argparse
 import dataclasses
 import json
 import os
-import re
 import shutil
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -26,25 +24,13 @@ for _k, _v in {"HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "WANDB_MODE": 
     os.environ.setdefault(_k, _v)
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
+from lerobot_temporalflow.sim.cli_runs import parse_train_losses, run_logged  # noqa: E402
+
 VENV_BIN = Path(sys.executable).parent
 
 
 def run(cmd: list[str], log: Path) -> float:
-    t0 = time.perf_counter()
-    with open(log, "w") as f:
-        rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=os.environ.copy()).returncode
-    if rc != 0:
-        raise RuntimeError(f"{Path(cmd[0]).name} failed (rc={rc}); last lines of {log}:\n{log.read_text()[-3000:]}")
-    return time.perf_counter() - t0
-
-
-def losses(log: Path) -> list[dict]:
-    """lerobot-train's `step:… loss:…` lines."""
-    rows = []
-    for line in log.read_text().splitlines():
-        if "loss:" in line and "step:" in line:
-            rows.append({k: v for k, v in re.findall(r"(\w+):([-+0-9.eE]+[KMB]?)", line[line.index("step:"):])})
-    return rows
+    return run_logged(cmd, log, env=os.environ.copy())  # this script's environment, set above
 
 
 def main(argv=None) -> dict:
@@ -123,7 +109,7 @@ def main(argv=None) -> dict:
     times["picture"] = time.perf_counter() - t
     times["total"] = sum(times.values())
 
-    tr = losses(train_log)
+    tr = parse_train_losses(train_log)
     result = {
         "out": str(out), "task": a.task, "times_s": {k: round(v, 1) for k, v in times.items()},
         "scripted": {"attempts": task_rep["attempts"], "successes": task_rep["successes"],

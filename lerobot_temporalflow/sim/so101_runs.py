@@ -4,7 +4,6 @@ held-out episodes, and the quickstart (record -> label -> train -> eval -> flow 
 from __future__ import annotations
 
 import json
-import math
 import os
 import subprocess
 import sys
@@ -13,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lerobot_temporalflow.sim.cli_runs import parse_train_losses, run_logged, subprocess_env, wilson_interval
 from lerobot_temporalflow.sim.so101_env import ENV_TYPE
 
 VENV_BIN = Path(sys.executable).parent
@@ -20,36 +20,6 @@ VENV_BIN = Path(sys.executable).parent
 # plugin does not import lerobot_temporalflow.sim.so101_env yet, run LeRobot's eval main after importing it.
 _EVAL_SHIM = ("import sys, lerobot_temporalflow.sim.so101_env; from lerobot.scripts.lerobot_eval import main; "
               "sys.argv[0] = 'lerobot-eval'; main()")
-
-
-def subprocess_env() -> dict:
-    env = dict(os.environ, HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1", WANDB_MODE="disabled",
-               MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), PYOPENGL_PLATFORM=os.environ.get("MUJOCO_GL", "egl"))
-    for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        env.setdefault(v, "1")  # shared 2-core box: threaded BLAS on tiny matmuls is slower under contention
-    return env
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """95 % Wilson score interval of a binomial proportion (sane at 0 and n, unlike the normal approximation)."""
-    if n == 0:
-        return 0.0, 1.0
-    p = successes / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
-def _run(cmd: list[str], log: Path, timeout: float | None = None) -> float:
-    log.parent.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    with open(log, "w") as f:
-        res = subprocess.run(cmd, env=subprocess_env(), stdout=f, stderr=subprocess.STDOUT, timeout=timeout)
-    if res.returncode != 0:
-        tail = log.read_text()[-3000:]
-        raise RuntimeError(f"{cmd[0]} failed (rc={res.returncode}); log {log}:\n{tail}")
-    return time.perf_counter() - t0
 
 
 def train(dataset_root: Path, out_dir: Path, *, history_mode: str = "queries", steps: int = 300, batch_size: int = 8,
@@ -71,30 +41,11 @@ def train(dataset_root: Path, out_dir: Path, *, history_mode: str = "queries", s
     log = log or out_dir.parent / f"{out_dir.name}.train.log"
     if out_dir.exists():
         raise FileExistsError(f"{out_dir} exists (lerobot-train refuses to overwrite a run); remove it first")
-    wall = _run(cmd, log)
+    wall = run_logged(cmd, log)
     ckpt = out_dir / "checkpoints" / "last" / "pretrained_model"
     if not (ckpt / "model.safetensors").is_file():
         raise RuntimeError(f"lerobot-train finished but wrote no checkpoint at {ckpt}; see {log}")
     return {"checkpoint": str(ckpt), "train_s": wall, "log": str(log), "losses": parse_train_losses(log)}
-
-
-def parse_train_losses(log: Path) -> list[dict]:
-    """lerobot-train's periodic log lines `step:… loss:… action_loss:…` as dicts (first and last matter)."""
-    import re
-
-    rows = []
-    for line in Path(log).read_text().splitlines():
-        if "loss:" not in line or "step:" not in line:
-            continue
-        row = {}
-        for k, v in re.findall(r"(\w+):([-+0-9.eE]+[KMB]?)", line[line.index("step:"):]):
-            mult = {"K": 1e3, "M": 1e6, "B": 1e9}.get(v[-1], 1)
-            try:
-                row[k] = float(v.rstrip("KMB")) * mult
-            except ValueError:
-                pass
-        rows.append(row)
-    return rows
 
 
 def evaluate(checkpoint: Path, out_dir: Path, *, n_episodes: int = 50, seed: int = 100_000, episode_length: int = 100,
@@ -108,7 +59,7 @@ def evaluate(checkpoint: Path, out_dir: Path, *, n_episodes: int = 50, seed: int
     ]
     cmd = [str(VENV_BIN / "lerobot-eval"), *args] if _plugin_registers_env() else [sys.executable, "-c", _EVAL_SHIM,
                                                                                      *args]
-    wall = _run(cmd, log or out_dir.parent / f"{out_dir.name}.eval.log")
+    wall = run_logged(cmd, log or out_dir.parent / f"{out_dir.name}.eval.log")
     info = json.loads((out_dir / "eval_info.json").read_text())
     succ = [bool(s) for task in info["per_task"] for s in task["metrics"]["successes"]]  # lerobot 0.6.1 layout
     if len(succ) != n_episodes:

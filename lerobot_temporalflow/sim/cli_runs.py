@@ -1,0 +1,61 @@
+"""Running LeRobot's CLIs (`lerobot-train`, `lerobot-eval`) from the simulator experiments: the subprocess
+environment, a logged run, lerobot-train's loss lines, and the success interval the reports print."""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import subprocess
+import time
+from pathlib import Path
+
+
+def subprocess_env() -> dict:
+    env = dict(os.environ, HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1", WANDB_MODE="disabled",
+               MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), PYOPENGL_PLATFORM=os.environ.get("MUJOCO_GL", "egl"))
+    for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        env.setdefault(v, "1")  # shared 2-core box: threaded BLAS on tiny matmuls is slower under contention
+    return env
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """95 % Wilson score interval of a binomial proportion (sane at 0 and n, unlike the normal approximation)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def run_logged(cmd: list[str], log: Path, timeout: float | None = None, env: dict | None = None) -> float:
+    """Run `cmd` with stdout+stderr to `log` (env: default subprocess_env()); wall seconds, or an error quoting the
+    log's tail."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    with open(log, "w") as f:
+        res = subprocess.run(cmd, env=env if env is not None else subprocess_env(), stdout=f,
+                             stderr=subprocess.STDOUT, timeout=timeout)
+    if res.returncode != 0:
+        tail = log.read_text()[-3000:]
+        raise RuntimeError(f"{cmd[0]} failed (rc={res.returncode}); log {log}:\n{tail}")
+    return time.perf_counter() - t0
+
+
+def parse_train_losses(log: Path) -> list[dict]:
+    """lerobot-train's periodic log lines `step:… loss:… action_loss:…` as dicts (first and last matter)."""
+    rows = []
+    for line in Path(log).read_text().splitlines():
+        if "loss:" not in line or "step:" not in line:
+            continue
+        row = {}
+        for k, v in re.findall(r"(\w+):([-+0-9.eE]+[KMB]?)", line[line.index("step:"):]):
+            mult = {"K": 1e3, "M": 1e6, "B": 1e9}.get(v[-1], 1)
+            try:
+                row[k] = float(v.rstrip("KMB")) * mult
+            except ValueError:
+                pass
+        rows.append(row)
+    return rows
