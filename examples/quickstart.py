@@ -3,8 +3,8 @@
 SO-101 pick-and-place in MuJoCo (CPU-friendly): record scripted demonstrations as a LeRobotDataset v3, label them
 with robot-surface flow (configs/embodiments/so101_front.yaml), train the tiny TemporalFlow model with
 `lerobot-train --policy.type=temporalflow`, evaluate it with `lerobot-eval --env.type=so101_pickplace`, draw the
-flow field and write outputs/quickstart/report.md. Measured on a quiet 2-core CPU with 200 steps: 5.3 min after
-install (record 34 s, label 5 s, train 249 s at 1.2 s/step, eval 28 s); 300 steps add ~2 min.
+flow field and write outputs/quickstart/report.md. Measured on a quiet 2-core CPU at the default 300 steps: 4.2 min
+after install (record 38 s, label 8 s, train 163 s, eval 33 s).
 
 LIBERO end to end (slower: LIBERO renders at 2-4 steps/s here): examples/libero_end_to_end.py.
 """
