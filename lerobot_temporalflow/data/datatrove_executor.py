@@ -11,7 +11,10 @@ markers of another embodiment / dataset state / parameters are never read, and a
 
 from __future__ import annotations
 
+import json
+import os
 import shutil
+import signal
 import sys
 import time
 from dataclasses import dataclass, field, replace
@@ -24,6 +27,8 @@ from lerobot_temporalflow.data.embodiment import Embodiment
 from lerobot_temporalflow.data.label_store import MANIFEST, STORE_DIR, labeller_lock, read_columns
 from lerobot_temporalflow.data.labelling import (
     LabelSummary,
+    WorkerLostError,
+    _how_it_died,
     describe_job,
     label_dataset,
     merge_parts,
@@ -58,19 +63,31 @@ class LabelEpisodeShard(PipelineStep):
     name = "temporal-flow labels"
     type = "LABEL"
 
-    def __init__(self, root, embodiment_yaml, intervals, params_overrides, num_workers, allow_short_episodes, wait):
+    def __init__(self, root, embodiment_yaml, intervals, params_overrides, num_workers, allow_short_episodes, wait,
+                 skip_bad_episodes: bool = False, report_dir=None):
         super().__init__()
         self.root, self.embodiment_yaml = str(root), str(embodiment_yaml)
         self.intervals, self.params_overrides = list(intervals), dict(params_overrides)
         self.num_workers, self.allow_short_episodes, self.wait = num_workers, allow_short_episodes, wait
+        self.skip_bad_episodes = skip_bad_episodes
+        self.report_dir = None if report_dir is None else str(report_dir)  # skipped episodes, one JSON per task
 
     def run(self, data=None, rank: int = 0, world_size: int = 1):
         params = replace(Embodiment.load(self.embodiment_yaml).params, **self.params_overrides)
         with self.track_time():
             s = label_dataset(self.root, self.embodiment_yaml, intervals=self.intervals, params=params,
                               num_workers=self.num_workers, num_shards=world_size, shard_index=rank, merge=False,
-                              allow_short_episodes=self.allow_short_episodes, progress=False, wait=self.wait)
+                              allow_short_episodes=self.allow_short_episodes, progress=False, wait=self.wait,
+                              skip_bad_episodes=self.skip_bad_episodes)
         self.stat_update("episodes_labelled", value=s.labelled_episodes)
+        self.stat_update("episodes_skipped", value=len(s.skipped_episodes or ()))
+        if self.report_dir is not None:  # read back by the local executor's summary (a resumed task adds its own)
+            out = Path(self.report_dir) / f"skipped_{rank:05d}.json"
+            out.parent.mkdir(parents=True, exist_ok=True)
+            old = json.loads(out.read_text()) if out.is_file() else []
+            tmp = out.with_suffix(".tmp")
+            tmp.write_text(json.dumps(sorted({tuple(x) for x in old} | set(s.skipped_episodes or ()))))
+            os.replace(tmp, out)
         return data
 
 
@@ -90,6 +107,97 @@ class MergeLabelParts(PipelineStep):
         merge_parts(self.root, embodiment_yaml=self.embodiment_yaml, intervals=self.intervals,
                     params_overrides=self.params_overrides, wait=self.wait, fps=self.fps)
         return data
+
+
+TASK_COMM = "label-task-"  # a task process's command name, then its rank
+
+
+class TaskLostError(WorkerLostError):
+    """A datatrove task's process died (kill -9, the OOM killer) before finishing its shard."""
+
+
+def _run_one_rank(pipeline, tasks: int, rank: int, logging_dir: str, conn):
+    """Child process: datatrove task `rank` alone (LocalPipelineExecutor with workers=1 runs it in this process: its
+    logs, stats and completion marker as usual); an exception goes back to the parent through `conn`."""
+    from datatrove.executor import LocalPipelineExecutor
+
+    os.setpgid(0, 0)  # its own process group: the parent can take down the task with its labelling workers
+    try:  # `ps`/`top` show which task a process is (15 characters at most: Linux's comm)
+        Path("/proc/self/comm").write_text(f"{TASK_COMM}{rank}"[:15])
+    except OSError:
+        pass
+    try:
+        LocalPipelineExecutor(pipeline, tasks=tasks, workers=1, local_tasks=1, local_rank_offset=rank,
+                              logging_dir=logging_dir).run()
+        conn.send(None)
+    except BaseException as e:  # noqa: BLE001 - everything goes to the parent, which re-raises it
+        try:
+            conn.send(e)
+        except Exception:  # noqa: BLE001 - an exception that does not pickle: its text
+            conn.send(RuntimeError(f"{type(e).__name__}: {e}"))
+        conn.close()
+        os._exit(1)
+    conn.close()
+
+
+def _run_local_tasks(pipeline, tasks: int, ranks, workers: int, logging_dir: Path):
+    """Run datatrove tasks `ranks` of `tasks`, `workers` at a time, each in its own process.
+
+    Not LocalPipelineExecutor(workers > 1): it runs tasks in a multiprocess.Pool, which waits forever for a task
+    whose process was killed (the pool replaces the worker, the task's result never comes). Here every task's
+    process sentinel is watched, as labelling._run_workers does for episodes: a task that dies stops the hand-out,
+    the tasks in flight finish (their parts and markers are kept for the resume), then TaskLostError names it. A task
+    that raises re-raises here, after the same wait."""
+    import multiprocessing as mp
+    from multiprocessing.connection import wait
+
+    ctx = mp.get_context("fork")  # the steps are already built: no re-import, no pickling of the pipeline
+    pending, running, lost, errors = list(ranks), {}, [], []
+    try:
+        while pending or running:
+            while pending and len(running) < workers and not (lost or errors):
+                rank = pending.pop(0)
+                recv, send = ctx.Pipe(duplex=False)
+                proc = ctx.Process(target=_run_one_rank, args=(pipeline, tasks, rank, str(logging_dir), send),
+                                   name=f"datatrove-task-{rank}")
+                proc.start()
+                send.close()
+                running[proc.sentinel] = (rank, proc, recv)
+            if not running:
+                break
+            for sentinel in wait(list(running)):
+                rank, proc, recv = running.pop(sentinel)
+                try:  # a killed task's pipe is closed with nothing in it: poll() says readable, recv() EOFError
+                    result = recv.recv() if recv.poll() else None
+                except EOFError:
+                    result = None
+                proc.join()
+                recv.close()
+                _kill_group(proc.pid)  # whatever the task left behind (datatrove's manager, labelling workers)
+                if isinstance(result, BaseException):
+                    errors.append(result)
+                elif proc.exitcode != 0:
+                    lost.append((rank, proc.pid, _how_it_died(proc.exitcode)))
+    finally:
+        for rank, proc, _ in running.values():  # an interrupt (Ctrl-C) or an error here: no task outlives the run
+            _kill_group(proc.pid)
+            proc.join()
+    if errors:
+        raise errors[0]
+    if lost:
+        (rank, pid, how), more = lost[0], lost[1:]
+        also = "".join(f"; task {r} (pid {p}) {h}" for r, p, h in more)
+        raise TaskLostError(
+            f"datatrove task {rank} (pid {pid}) {how} before finishing its episode shard{also}. Finished tasks and "
+            f"episodes are kept: run the same command again to resume. The task's log: "
+            f"{logging_dir / 'logs' / f'task_{rank:05d}.log'}")
+
+
+def _kill_group(pgid: int):
+    try:
+        os.killpg(pgid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        pass
 
 
 def _has_part(path: Path, job: str) -> bool:
@@ -123,11 +231,13 @@ def label_with_datatrove(dataset_root_or_repo, embodiment_yaml, *, executor: str
                          workers: int | None = None, num_workers: int | None = None, intervals=FLOW_INTERVALS,
                          params_overrides: dict | None = None, overwrite: bool = False,
                          allow_short_episodes: bool = False, logging_dir=None, slurm: SlurmOptions | None = None,
-                         wait: bool = False) -> LabelSummary | str:
+                         wait: bool = False, skip_bad_episodes: bool = False) -> LabelSummary | str:
     """Label a dataset through datatrove: `tasks` episode shards, then the merge as a dependent stage.
 
-    executor="local": LocalPipelineExecutor, `workers` tasks at a time (default: min(tasks, cores)), each with
-    `num_workers` labelling processes (default: cores // workers); returns the LabelSummary. executor="slurm":
+    executor="local": datatrove tasks (LocalPipelineExecutor, one rank each) in `workers` watched processes at a
+    time (default: min(tasks, cores)), each with `num_workers` labelling processes (default: cores // workers);
+    a task killed midway raises TaskLostError instead of hanging (see _run_local_tasks); returns the
+    LabelSummary (skip_bad_episodes: the masked episodes of every task). executor="slurm":
     SlurmPipelineExecutor (a job array of `tasks`, the merge job starts afterok); returns what was submitted.
     A rerun resumes: finished tasks are skipped by their completion markers, unfinished ones by their episodes'
     parts. Logs, markers and (Slurm) the launch scripts go under `logging_dir` (default:
@@ -138,8 +248,6 @@ def label_with_datatrove(dataset_root_or_repo, embodiment_yaml, *, executor: str
     except ImportError as e:
         raise ImportError(f"--executor {executor} --tasks {tasks} runs on datatrove, which is not installed: "
                           f"{EXTRA_HINT}") from e
-    import os
-
     if executor not in ("local", "slurm"):
         raise ValueError(f"executor={executor!r}: expected 'local' or 'slurm'")
     if tasks < 1:
@@ -176,21 +284,27 @@ def label_with_datatrove(dataset_root_or_repo, embodiment_yaml, *, executor: str
     if executor == "local":
         workers = max(1, min(workers or cores, tasks))
         per_task = num_workers or max(1, cores // workers)
-        label_exec = LocalPipelineExecutor(
-            [LabelEpisodeShard(**label, num_workers=per_task, allow_short_episodes=allow_short_episodes, wait=wait)],
-            tasks=tasks, workers=workers, logging_dir=str(logs / "label"), start_method="fork")
-        merge_step = MergeLabelParts(**label, wait=wait)
-        merge_exec = LocalPipelineExecutor([merge_step], tasks=1, workers=1, logging_dir=str(logs / "merge"),
-                                           depends=label_exec)
+        reports = logs / "label" / "skipped"
+        label_step = LabelEpisodeShard(**label, num_workers=per_task, allow_short_episodes=allow_short_episodes,
+                                       wait=wait, skip_bad_episodes=skip_bad_episodes, report_dir=reports)
+        label_exec = LocalPipelineExecutor([label_step], tasks=tasks, workers=workers,
+                                           logging_dir=str(logs / "label"))
         t0 = time.perf_counter()
-        label_exec.run()
+        _run_local_tasks([label_step], tasks, label_exec.get_incomplete_ranks(range(tasks)), workers, logs / "label")
         dt = time.perf_counter() - t0
+        if missing := label_exec.get_incomplete_ranks(range(tasks)):  # should not happen: every task returned 0
+            raise RuntimeError(f"datatrove tasks {missing} have no completion marker in {logs / 'label'}")
+        merge_step = MergeLabelParts(**label, wait=wait)
         merge_step.fps = frames_todo / dt if frames_todo and dt > 0 else 0.0
+        # the label stage ran above (label_exec was never .run()): the merge is the next stage, not a dependent
+        merge_exec = LocalPipelineExecutor([merge_step], tasks=1, workers=1, logging_dir=str(logs / "merge"))
         (logs / "merge" / "completions" / "00000").unlink(missing_ok=True)  # the sidecar is gone: merge again
         merge_exec.run()
         # labelling's own summary of the merged sidecar (its no-op path reads the manifest), for this run
         s = label_dataset(root, embodiment_yaml, intervals=intervals, params=params, num_workers=1, progress=False)
-        return replace(s, labelled_episodes=len(todo), frames_per_s=merge_step.fps)
+        skipped = sorted({(int(e), why) for f in (reports.glob("skipped_*.json") if reports.is_dir() else ())
+                          for e, why in json.loads(f.read_text())})
+        return replace(s, labelled_episodes=len(todo), frames_per_s=merge_step.fps, skipped_episodes=skipped or None)
 
     env = slurm.env_command or (f"source {Path(sys.prefix) / 'bin' / 'activate'}"
                                 if (Path(sys.prefix) / "bin" / "activate").is_file() else None)
@@ -198,7 +312,7 @@ def label_with_datatrove(dataset_root_or_repo, embodiment_yaml, *, executor: str
                   sbatch_args=dict(slurm.sbatch_args), slurm_logs_folder=str(logs / "slurm_logs"))
     label_exec = SlurmPipelineExecutor(
         [LabelEpisodeShard(**label, num_workers=slurm.cpus_per_task, allow_short_episodes=allow_short_episodes,
-                           wait=wait)],
+                           wait=wait, skip_bad_episodes=skip_bad_episodes)],
         tasks=tasks, cpus_per_task=slurm.cpus_per_task, mem_per_cpu_gb=slurm.mem_per_cpu_gb,
         job_name=slurm.job_name, logging_dir=str(logs / "label"), **common)
     (logs / "merge" / "completions" / "00000").unlink(missing_ok=True)
@@ -210,4 +324,4 @@ def label_with_datatrove(dataset_root_or_repo, embodiment_yaml, *, executor: str
             f"(job {merge_exec.job_id}, after the labelling job succeeds); launch scripts and logs in {logs}")
 
 
-__all__ = ["LabelEpisodeShard", "MergeLabelParts", "SlurmOptions", "label_with_datatrove"]
+__all__ = ["LabelEpisodeShard", "MergeLabelParts", "SlurmOptions", "TaskLostError", "label_with_datatrove"]

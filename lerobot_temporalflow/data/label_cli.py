@@ -73,8 +73,6 @@ def _datatrove(args, over) -> str:
     if args.num_shards != 1 or args.merge_only:
         raise ValueError("--num-shards/--shard-index/--merge-only are the job-array way without datatrove; with "
                          "--tasks/--executor slurm datatrove shards and merges itself: drop them")
-    if getattr(args, "skip_bad_episodes", False):
-        raise ValueError("--skip-bad-episodes is not passed to datatrove tasks yet: label without --tasks/--executor")
     slurm = None
     if args.executor == "slurm":
         if not args.partition:
@@ -88,7 +86,8 @@ def _datatrove(args, over) -> str:
     return str(label_with_datatrove(
         args.dataset, args.embodiment, executor=args.executor, tasks=args.tasks, workers=args.workers,
         num_workers=args.num_workers, intervals=args.intervals, params_overrides=over, overwrite=args.overwrite,
-        allow_short_episodes=args.allow_short_episodes, logging_dir=args.logging_dir, slurm=slurm, wait=args.wait))
+        allow_short_episodes=args.allow_short_episodes, logging_dir=args.logging_dir, slurm=slurm, wait=args.wait,
+        skip_bad_episodes=args.skip_bad_episodes))
 
 
 def main(argv=None) -> int:

@@ -1,5 +1,6 @@
 """Shared builders for the data tests: a tiny LIBERO-like LeRobotDataset."""
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -63,3 +64,28 @@ def rewrite_column(root, key, fn):
     col = fn(col)
     arr = pa.array(list(col), type=t.schema.field(key).type)
     pq.write_table(t.set_column(t.schema.get_field_index(key), key, arr), f)
+
+
+def _comm(pid):
+    try:
+        return open(f"/proc/{pid}/comm").read().strip()
+    except OSError:
+        return None
+
+
+def forked_children(pid, comm_prefix=None) -> list[int]:
+    """The live children of `pid` that it forked (they carry its command name: start-up also runs short-lived
+    helper programs, e.g. ldconfig through ctypes.util.find_library, which are not workers), or whose command name
+    starts with `comm_prefix` (a process that names itself)."""
+    out = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                fields = open(f"/proc/{entry}/stat").read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            comm = _comm(int(entry))
+            if int(fields[1]) == pid and (comm == _comm(pid) if comm_prefix is None else
+                                          (comm or "").startswith(comm_prefix)):
+                out.append(int(entry))
+    return out

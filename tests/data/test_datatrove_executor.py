@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from data_fixtures import LIBERO_YAML
+from data_fixtures import LIBERO_YAML, forked_children
 
-from lerobot_temporalflow.data.datatrove_executor import label_with_datatrove
+from lerobot_temporalflow.data.datatrove_executor import TASK_COMM, label_with_datatrove
 from lerobot_temporalflow.data.label_store import LabelStore
 
 LABEL_CLI = Path(sys.executable).parent / "lerobot-temporalflow-label"
@@ -105,6 +105,37 @@ def test_cli_killed_local_run_resumes_bit_identical(labelled_reference, dataset_
     res = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
     assert f"78 frames in 3 episodes ({3 - len(done)} labelled now)" in res.stdout, (done, res.stdout)
+    _same_sidecar(labelled_reference[0], dataset_copy)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(480)
+def test_cli_one_killed_task_stops_the_run_then_resumes(labelled_reference, dataset_copy):
+    """kill -9 one datatrove task, not the run: datatrove's own Pool would wait for it forever; ours says which task
+    died, in one line, and the rerun finishes bit-identical."""
+    args = [str(LABEL_CLI), str(dataset_copy), str(LIBERO_YAML), "--tasks", "3", "--workers", "2", "--no-progress"]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline, killed = time.time() + 300, None  # start-up takes minutes on a loaded 2-core machine
+    while time.time() < deadline and killed is None and proc.poll() is None:
+        for kid in forked_children(proc.pid, comm_prefix=TASK_COMM):
+            try:
+                os.kill(kid, signal.SIGKILL)
+            except ProcessLookupError:
+                continue
+            killed = kid
+            break
+        time.sleep(0.005)
+    assert killed is not None, "no datatrove task process appeared"
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 2, (out, err[-3000:])
+    line = [ln for ln in err.splitlines() if ln.startswith("lerobot-temporalflow-label: error: ")]
+    assert len(line) == 1 and re.search(rf"datatrove task [0-2] \(pid {killed}\) was killed by SIGKILL .* run the same "
+                                        rf"command again to resume", line[0]), err[-3000:]
+    assert not (dataset_copy / "temporal_flow" / "manifest.json").exists()
+    assert not [p for p in Path("/proc").glob("[0-9]*/comm")  # no task outlived the run (orphans go to init)
+                if p.is_file() and p.read_text(errors="ignore").startswith(TASK_COMM)]
+    res = subprocess.run(args, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
     _same_sidecar(labelled_reference[0], dataset_copy)
 
 

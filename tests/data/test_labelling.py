@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 import yaml
-from data_fixtures import EPISODE_LENGTHS, LIBERO_YAML, REPO, rewrite_column
+from data_fixtures import EPISODE_LENGTHS, LIBERO_YAML, REPO, forked_children, rewrite_column
 
 from lerobot_temporalflow.data.embodiment import Embodiment, EmbodimentError
 from lerobot_temporalflow.data.label_store import LabelStore, read_columns
@@ -241,39 +241,17 @@ def test_a_worker_that_dies_stops_the_run_naming_its_episode_and_keeps_the_rest(
     assert all(np.array_equal(ref[k], got[k]) for k in ref)
 
 
-def _comm(pid):
-    try:
-        return open(f"/proc/{pid}/comm").read().strip()
-    except OSError:
-        return None
-
-
-def _children(pid):
-    out = []
-    for stat in os.listdir("/proc"):
-        if stat.isdigit():
-            try:
-                fields = open(f"/proc/{stat}/stat").read().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[1]) == pid:
-                out.append(int(stat))
-    return out
-
-
 @pytest.mark.slow
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(480)
 def test_cli_worker_sigkilled_mid_episode_exits_2_with_one_line(dataset_copy):
     """Item 4 through the real console script: kill -9 one worker while it labels; the CLI must not hang."""
     exe = [str(LABEL_CLI)] if LABEL_CLI.exists() else [sys.executable, "-m", "lerobot_temporalflow.data.label_cli"]
     proc = subprocess.Popen([*exe, str(dataset_copy), str(LIBERO_YAML), "--num-workers", "2", "--no-progress"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 120
+    deadline = time.time() + 300  # start-up alone takes minutes on a loaded 2-core machine
     killed = None
     while time.time() < deadline and killed is None and proc.poll() is None:
-        # a labelling worker: a forked child, so it has the CLI's command name (start-up also runs short-lived
-        # helper programs, e.g. ldconfig through ctypes.util.find_library, which must not be the one killed)
-        for kid in [k for k in _children(proc.pid) if _comm(k) == _comm(proc.pid)]:
+        for kid in forked_children(proc.pid):
             try:
                 os.kill(kid, signal.SIGKILL)
             except ProcessLookupError:

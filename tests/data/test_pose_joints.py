@@ -219,3 +219,16 @@ def test_a_frame_the_arm_cannot_reach_stops_the_run_naming_it_or_is_skipped(eef_
         m = np.load(root / "temporal_flow" / f"mask_{r}.npy")
         assert not m[30:52].any() and m[:30].any() and m[52:].any()
     assert json.loads((root / "temporal_flow" / "manifest.json").read_text())["summary"]["nonfinite_frames"] == 22
+
+    # the same through datatrove tasks: the failing frame is named the same way, the skipped episode is reported and
+    # the sidecar is the one-process run's
+    on_dt = tmp_path / "bad_datatrove"
+    shutil.copytree(root, on_dt)
+    shutil.rmtree(on_dt / "temporal_flow")
+    assert main([str(on_dt), str(EEF_YAML), "--tasks", "2", "--no-progress"]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("lerobot-temporalflow-label: error: ")]
+    assert len(err) == 1 and "episode 1, frame 5 (global index 35): position residual" in err[0], err
+    assert main([str(on_dt), str(EEF_YAML), "--tasks", "2", "--no-progress", "--skip-bad-episodes"]) == 0
+    assert "skipped 1 episodes (labels all masked): episode 1: episode 1, frame 5" in capsys.readouterr().out
+    for name in ("flow_8.npy", "mask_8.npy", "flow_15.npy", "mask_15.npy"):
+        assert np.array_equal(np.load(root / "temporal_flow" / name), np.load(on_dt / "temporal_flow" / name)), name
