@@ -79,6 +79,10 @@ class Embodiment:
             raw = yaml.safe_load(path.read_text())
         except yaml.YAMLError as e:
             raise EmbodimentError(f"{path}: not valid YAML: {e}") from e
+        if isinstance(raw, dict) and "scenes" in raw:  # one file per scene, picked per episode (data/scenes.py)
+            from lerobot_temporalflow.data.scenes import SceneSet
+
+            return SceneSet.from_dict(raw, path)
         return cls.from_dict(raw, path)
 
     @classmethod
@@ -136,6 +140,11 @@ class Embodiment:
                 integer("robot.robosuite.idn", rs["idn"])
         if "package_dirs" in robot and not isinstance(robot["package_dirs"] or {}, dict):
             raise err("robot.package_dirs", f"expected a mapping package name -> directory, got {robot['package_dirs']!r}")
+        if "base_body" in robot:
+            bb = robot["base_body"]
+            # a list: sibling subtrees as one robot in their parent's frame (gym-aloha's two arms)
+            if not (isinstance(bb, str) or (isinstance(bb, list) and bb and all(isinstance(b, str) for b in bb))):
+                raise err("robot.base_body", f"expected a body name or a list of body names, got {bb!r}")
         if "visual_groups" in robot:
             vg = robot["visual_groups"]
             if not isinstance(vg, list):

@@ -137,10 +137,14 @@ class RobotModel:
     # ------------------------------------------------------------------------------------------------- MJCF
     @classmethod
     def from_mjcf(
-        cls, path=None, *, xml: str | None = None, base_body: str | None = None, visual_groups=(1,)
+        cls, path=None, *, xml: str | None = None, base_body: str | list[str] | None = None, visual_groups=(1,)
     ) -> "RobotModel":
         """A robot from an MJCF file (or XML string): the subtree under `base_body` (default: the only child of the
-        world body), geoms of `visual_groups` only (robosuite/LIBERO: group 1 = visual, 0 = collision)."""
+        world body), geoms of `visual_groups` only (robosuite/LIBERO: group 1 = visual, 0 = collision).
+
+        `base_body` may list sibling bodies (e.g. the two arms of gym-aloha's bimanual scene, whose world also holds
+        free objects): the robot is the union of their subtrees, in the frame of their common parent, with one link
+        id space across them."""
         import mujoco
 
         try:
@@ -248,15 +252,23 @@ def _model_from_mj(m, src: str, base_body: str | None, visual_groups: tuple) -> 
         if len(roots) != 1:
             names = [m.body(b).name for b in roots]
             raise ValueError(f"MJCF {src}: world has {len(roots)} child bodies {names}; pass base_body=")
-        base = roots[0]
+        bases = roots
     else:
-        base = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, base_body)
-        if base < 0:
-            raise ValueError(f"MJCF {src}: no body named {base_body!r}")
+        bases = []
+        for name in [base_body] if isinstance(base_body, str) else list(base_body):
+            b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
+            if b < 0:
+                raise ValueError(f"MJCF {src}: no body named {name!r}")
+            bases.append(b)
+    # several roots: posed in their common parent's frame (their offsets from it become part of the FK)
+    frame_parent = int(m.body_parentid[bases[0]]) if len(bases) > 1 else -1
+    if len(bases) > 1 and any(int(m.body_parentid[b]) != frame_parent for b in bases):
+        names = {m.body(b).name: m.body(int(m.body_parentid[b])).name for b in bases}
+        raise ValueError(f"MJCF {src}: base bodies must share one parent body, got parents {names}")
     in_tree = np.zeros(nb, bool)
-    in_tree[base] = True
-    for b in range(base + 1, nb):  # MuJoCo numbers bodies parents-first
-        in_tree[b] = in_tree[m.body_parentid[b]]
+    in_tree[bases] = True
+    for b in range(min(bases) + 1, nb):  # MuJoCo numbers bodies parents-first
+        in_tree[b] |= in_tree[m.body_parentid[b]]
     bodies = [b for b in range(nb) if in_tree[b]]
 
     joints = []
@@ -273,12 +285,12 @@ def _model_from_mj(m, src: str, base_body: str | None, visual_groups: tuple) -> 
     chain = []
     for b in bodies:
         T0 = make_T(quat_matrix(m.body_quat[b]), m.body_pos[b])
-        parent = m.body_parentid[b] if b != base else -1
+        parent = m.body_parentid[b] if b not in bases else -1
         js = [
             (col[j], int(m.jnt_type[j]), m.jnt_pos[j].copy(), m.jnt_axis[j].copy(), float(m.qpos0[m.jnt_qposadr[j]]))
             for j in range(m.body_jntadr[b], m.body_jntadr[b] + m.body_jntnum[b])
         ]
-        chain.append((b, parent, T0 if b != base else np.eye(4), js))
+        chain.append((b, parent, T0 if (b not in bases or frame_parent >= 0) else np.eye(4), js))
     hinge = int(mujoco.mjtJoint.mjJNT_HINGE)
 
     # geometry: visual geoms of the subtree, expressed in their body frame
