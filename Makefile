@@ -16,7 +16,7 @@ export OPENBLAS_NUM_THREADS ?= 1
 # LIBERO reads this once, at import, and would otherwise write ~/.libero/config.yaml.
 export LIBERO_CONFIG_PATH ?= $(abspath $(VENV))/etc/libero
 
-.PHONY: venv test quickstart libero-setup libero-quickstart bench clean
+.PHONY: venv test quickstart libero-setup libero-quickstart aloha-quickstart bench clean
 
 $(VENV)/.installed: pyproject.toml
 	@test -n "$(PYTHON)" || (echo "Python 3.12 not found: set PYTHON=/path/to/python3.12" && exit 1)
@@ -39,6 +39,10 @@ libero-setup: venv
 
 libero-quickstart: libero-setup
 	$(PY) examples/libero_end_to_end.py --out outputs/libero_e2e
+
+# ALOHA (two arms, gym-aloha) end to end: scripted transfer-cube demos -> labels -> lerobot-train -> lerobot-eval.
+aloha-quickstart: venv
+	$(PY) examples/aloha_quickstart.py --out outputs/aloha_quickstart
 
 bench: venv
 	$(PY) benchmarks/train_step.py
