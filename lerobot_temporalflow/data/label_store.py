@@ -272,6 +272,20 @@ def read_info(root: Path) -> dict:
     return json.loads(p.read_text())
 
 
+def read_tasks(root: Path) -> dict[int, str]:
+    """task_index -> task text (LeRobot v3 meta/tasks.parquet: the text is the index, `task_index` a column)."""
+    import pyarrow.parquet as pq
+
+    f = Path(root) / "meta" / "tasks.parquet"
+    if not f.is_file():
+        raise FileNotFoundError(f"{root}: no meta/tasks.parquet (a LeRobot v3 dataset lists its tasks there)")
+    t = pq.read_table(f).to_pandas()
+    if "task_index" not in t.columns:
+        raise KeyError(f"{f}: no `task_index` column; columns: {list(t.columns)}")
+    texts = t["task"] if "task" in t.columns else t.index
+    return {int(i): str(x) for x, i in zip(texts, t["task_index"])}
+
+
 def read_columns(root: Path, keys: list[str]) -> dict[str, np.ndarray]:
     """index / episode_index / frame_index + the given columns from the data parquet files (no video decode), sorted
     by global index."""

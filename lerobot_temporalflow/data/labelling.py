@@ -20,7 +20,6 @@ import numpy as np
 
 from lerobot_temporalflow.constants import FLOW_GRID, FLOW_INTERVALS, POLICY_IMAGE_SIZE
 from lerobot_temporalflow.data.embodiment import Embodiment, EmbodimentError
-from lerobot_temporalflow.data.pose_joints import PoseSolveError, residual_percentiles
 from lerobot_temporalflow.data.label_store import (
     FORMAT_VERSION,
     MANIFEST,
@@ -34,8 +33,11 @@ from lerobot_temporalflow.data.label_store import (
     labeller_lock,
     read_columns,
     read_info,
+    read_tasks,
     remove_temp_files,
 )
+from lerobot_temporalflow.data.pose_joints import PoseSolveError, residual_percentiles
+from lerobot_temporalflow.data.scenes import SceneSet
 from lerobot_temporalflow.flow.labels import LabelParams, label_sequence
 from lerobot_temporalflow.flow.render import Renderer
 
@@ -140,8 +142,8 @@ def _set_single_thread():
 
 
 def _label_episode(task):
-    ep, lo, hi, q, ext = task
-    emb: Embodiment = _W["emb"]
+    ep, lo, hi, q, ext, scene = task
+    emb: Embodiment = _W["emb"] if scene is None else _W["emb"].member(scene)
     t0 = time.perf_counter()
     cam = emb.camera(ext, first_index=lo)
     out = label_sequence(emb.robot, cam, q, _W["intervals"], _W["params"], renderer=_W["renderer"])
@@ -352,11 +354,34 @@ def label_dataset(
             f"is all-masked there{rest}"
         )
 
+    scenes = episode_scenes(root, emb, cols, episodes)
+
     store_dir = root / STORE_DIR
     with labeller_lock(store_dir, shard=(num_shards, shard_index) if num_shards > 1 else None, wait=wait,
                        on_wait=_say_waiting):
         return _label_locked(root, emb, params, intervals, info, robot, keys, cols, n, episodes, num_workers,
-                             num_shards, shard_index, overwrite, merge, progress, skip_bad_episodes)
+                             num_shards, shard_index, overwrite, merge, progress, skip_bad_episodes, scenes)
+
+
+def episode_scenes(root, emb: Embodiment, cols, episodes) -> dict[int, str] | None:
+    """A scene set (data/scenes.py): episode -> scene, from each episode's task; every task is placed before any
+    labelling starts (one error lists those that are not). None for a plain embodiment."""
+    if not isinstance(emb, SceneSet):
+        return None
+    per_episode = {e: sorted(set(cols["task_index"][a:b].tolist())) for e, a, b in episodes}
+    tasks = read_tasks(root)
+    scenes = emb.scenes_of_episodes(tasks, {e: t[0] for e, t in per_episode.items()}, str(root))
+    for e, ts in per_episode.items():
+        other = {emb.scene_of(tasks[t]) for t in ts}
+        if len(other) > 1:
+            raise EmbodimentError(f"{root}: episode {e} has tasks of scenes {sorted(other)} "
+                                  f"({[tasks[t] for t in ts]}); an episode is recorded in one scene")
+    return scenes
+
+
+def _placed(emb: Embodiment, scenes: dict | None, e: int) -> Embodiment:
+    """The embodiment episode e is labelled with: its scene's member of a scene set, else emb itself."""
+    return emb if scenes is None else emb.member(scenes[e])
 
 
 def _episode_joints(emb: Embodiment, cols, keys, features, e, a, b, skip_bad: bool, skipped: list) -> np.ndarray:
@@ -386,7 +411,7 @@ def describe_job(root, emb: Embodiment, params: LabelParams, intervals, keys, co
 
 
 def _label_locked(root, emb, params, intervals, info, robot, keys, cols, n, episodes, num_workers, num_shards,
-                  shard_index, overwrite, merge, progress, skip_bad_episodes=False) -> LabelSummary:
+                  shard_index, overwrite, merge, progress, skip_bad_episodes=False, scenes=None) -> LabelSummary:
     from tqdm.auto import tqdm
 
     job, job_desc = describe_job(root, emb, params, intervals, keys, cols)
@@ -429,18 +454,22 @@ def _label_locked(root, emb, params, intervals, info, robot, keys, cols, n, epis
                 pass
         todo.append((e, a, b))
 
-    ext_all = cols[emb.extrinsics_key] if emb.extrinsics_key else None
+    def extrinsics(e, a, b):
+        key = _placed(emb, scenes, e).extrinsics_key
+        return None if not key else cols[key][a:b]
+
     skipped: list = []
     tasks = (
-        (e, a, b, _episode_joints(emb, cols, keys, info["features"], e, a, b, skip_bad_episodes, skipped),
-         None if ext_all is None else ext_all[a:b])
+        (e, a, b, _episode_joints(_placed(emb, scenes, e), cols, keys, info["features"], e, a, b, skip_bad_episodes,
+                                  skipped), extrinsics(e, a, b), None if scenes is None else scenes[e])
         for e, a, b in todo
     )
     renderer = Renderer(robot, POLICY_IMAGE_SIZE, cull=params.cull)
     _W.update(emb=emb, intervals=intervals, params=params, renderer=renderer, job=np.array(job), parts=parts,
               job_desc=np.array(json.dumps(job_desc, sort_keys=True)))
     if todo:  # compile/load the numba kernels once in the parent, before forking
-        label_sequence(robot, emb.camera(ext_all[:2] if ext_all is not None else None),
+        e, a, _ = todo[0]
+        label_sequence(robot, _placed(emb, scenes, e).camera(extrinsics(e, a, a + 2)),
                        np.zeros((2, robot.dof)), (1,), params, renderer=renderer)
     workers = num_workers or os.cpu_count() or 1
     workers = max(1, min(workers, len(todo)))

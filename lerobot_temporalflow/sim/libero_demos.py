@@ -214,9 +214,20 @@ def dry_run(task: str, init_ids: list[int], max_steps: int | None = None) -> lis
     return out
 
 
-def dataset_features(size: int = IMAGE_SIZE, video: bool = False) -> dict:
+LAYOUTS = ("ours", "lerobot")
+# LeRobot's public LIBERO datasets (lerobot/libero, HuggingFaceVLA/libero; LeRobot docs/source/libero.mdx "Policy
+# inputs and outputs"): the two cameras, the 8-d eef state and the 7-d action, nothing else: no joints, no camera pose
+LEROBOT_LIBERO_KEYS = ("observation.images.image", "observation.images.image2", "observation.state", "action")
+
+
+def dataset_features(size: int = IMAGE_SIZE, video: bool = False, layout: str = "ours") -> dict:
+    """layout="ours": LeRobot's LIBERO layout plus the joints, the camera poses and the scripted stage (what the
+    recorder knows); layout="lerobot": exactly the keys of LeRobot's public LIBERO datasets (label those with
+    configs/embodiments/libero_panda_agentview_eef_scenes.yaml: joints from the pose, scene from the task)."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout={layout!r}: expected one of {LAYOUTS}")
     img = {"dtype": "video" if video else "image", "shape": (size, size, 3), "names": ["height", "width", "channels"]}
-    return {
+    ours = {
         "observation.images.image": img,
         "observation.images.image2": dict(img),
         "observation.state": {"dtype": "float32", "shape": (8,), "names": STATE_NAMES},
@@ -226,6 +237,7 @@ def dataset_features(size: int = IMAGE_SIZE, video: bool = False) -> dict:
         "labels.T_eye_in_hand_from_base": {"dtype": "float32", "shape": (16,), "names": None},
         "labels.stage": {"dtype": "int64", "shape": (1,), "names": ["stage"]},
     }
+    return ours if layout == "ours" else {k: ours[k] for k in LEROBOT_LIBERO_KEYS}
 
 
 def policy_input_features(dataset_features: dict, suite: str = "libero_spatial", task_id: int = 0) -> dict:
@@ -284,13 +296,13 @@ class RecordingReport:
 
 def record(root, tasks=tuple(TASK_PLANS), num_episodes: int = 5, seed: int = 0, *, video: bool = False,
            keep_failures: bool = False, overwrite: bool = False, progress: bool = True, repo_id: str | None = None,
-           max_attempts: int | None = None, max_steps: int | None = None) -> RecordingReport:
+           max_attempts: int | None = None, max_steps: int | None = None, layout: str = "ours") -> RecordingReport:
     """`num_episodes` successful scripted episodes per task into a new LeRobotDataset v3 at `root`.
 
     Attempts walk init states seed, seed+1, ... (mod 50) and stop after `max_attempts` (default 2 * num_episodes)
     per task; failed attempts are dropped unless keep_failures, and every attempt's outcome is in
     meta/libero_recording.json. max_steps caps an episode (default: LeRobot's suite limit, e.g. 280 for
-    libero_spatial); a capped unfinished episode is a failure."""
+    libero_spatial); a capped unfinished episode is a failure. layout: see dataset_features."""
     ensure_setup()
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -308,7 +320,7 @@ def record(root, tasks=tuple(TASK_PLANS), num_episodes: int = 5, seed: int = 0, 
     report = RecordingReport(str(root))
     with atomic_directory(root, overwrite) as tmp:
         ds = LeRobotDataset.create(repo_id=repo_id or f"local/{root.name}", fps=FPS, root=tmp, robot_type="panda",
-                                   features=dataset_features(IMAGE_SIZE, video), use_videos=video,
+                                   features=(features := dataset_features(IMAGE_SIZE, video, layout)), use_videos=video,
                                    video_backend=choose_video_backend())
         bar = tqdm(total=num_episodes * len(tasks), unit="ep", desc=f"libero demos {root.name}", disable=not progress)
         for task in tasks:
@@ -345,7 +357,7 @@ def record(root, tasks=tuple(TASK_PLANS), num_episodes: int = 5, seed: int = 0, 
                     continue
                 t1 = time.perf_counter()
                 for f in frames:
-                    ds.add_frame(f)
+                    ds.add_frame({k: v for k, v in f.items() if k in features or k == "task"})
                 ds.save_episode()
                 report.write_seconds += time.perf_counter() - t1
                 rep["episode_init_states"].append(init_id)
@@ -384,6 +396,8 @@ def main(argv=None) -> int:
     ap.add_argument("--keep-failures", action="store_true")
     ap.add_argument("--overwrite", action="store_true")
     ap.add_argument("--repo-id", default=None)
+    ap.add_argument("--layout", choices=LAYOUTS, default="ours",
+                    help="lerobot: exactly LeRobot's public LIBERO features (no joints, no camera pose)")
     ap.add_argument("--dry-run", action="store_true", help="physics-only success measurement, writes nothing")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
@@ -404,6 +418,6 @@ def main(argv=None) -> int:
     announce_video_backend()
     rep = record(args.root, tasks, args.num_episodes, args.seed, video=args.video, keep_failures=args.keep_failures,
                  overwrite=args.overwrite, progress=not args.no_progress, repo_id=args.repo_id,
-                 max_attempts=args.max_attempts)
+                 max_attempts=args.max_attempts, layout=args.layout)
     print(json.dumps(asdict(rep), indent=1))
     return 0
