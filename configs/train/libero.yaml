@@ -1,9 +1,15 @@
 # Paper recipe, LIBERO (§IV-A): joint training on Spatial/Object/Goal/Long for 30k steps from pi05_base,
 # batch 32 per GPU x 8 GPUs, lambda_temp = 1. Launch (8 GPUs):
 #   accelerate launch --multi_gpu --num_processes=8 $(which lerobot-train) --config_path=configs/train/libero.yaml
-# Label the dataset first: lerobot-temporalflow-label <dataset root> configs/embodiments/libero_panda_agentview.yaml
+# Dataset: HuggingFaceVLA/libero, what LeRobot's docs fine-tune pi0.5 on (docs/source/libero.mdx, "Reproducing
+# published results"): the four suites mixed, 1,693 episodes / 273,465 frames / 40 tasks, cameras
+# observation.images.image (agentview) + observation.images.image2 (wrist), 256x256, observation.state = eef pose +
+# gripper (8), action 7, no arm joints. lerobot/libero holds the same data as video (1.9 GB instead of 69.9 GB):
+# set repo_id to it with a video backend. Label it first, one run for all four suites (joints solved from the eef
+# pose; each episode's camera and base from its task's LIBERO scene class):
+#   lerobot-temporalflow-label HuggingFaceVLA/libero configs/embodiments/libero_panda_agentview_eef_scenes.yaml
 dataset:
-  repo_id: physical-intelligence/libero
+  repo_id: HuggingFaceVLA/libero
   image_transforms:
     enable: false          # geometric augmentation would misalign the flow labels (photometric only if enabled)
 policy:
