@@ -55,6 +55,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--exact-render", action="store_true", help="record with gym-aloha's 4x multisampling (slower)")
     a = ap.parse_args(argv)
 
+    from lerobot_temporalflow.data.label_store import LabelStore
     from lerobot_temporalflow.sim import aloha
     from lerobot_temporalflow.video_backend import announce_video_backend, choose_video_backend
 
@@ -63,13 +64,14 @@ def main(argv=None) -> dict:
     announce_video_backend()
     times: dict[str, float] = {}
     ds_root = out / "dataset"
-    t = time.perf_counter()
-    rec = aloha.record(ds_root, "transfer_cube", a.episodes, a.seed, duration=a.duration,
-                       fast_render=not a.exact_render, overwrite=True)
-    times["record"] = time.perf_counter() - t
-    t = time.perf_counter()
-    lab = aloha.label(ds_root, num_workers=min(2, os.cpu_count() or 1))
-    times["label"] = time.perf_counter() - t
+    # the recorder's own command line (README), labelling included
+    times["record + label"] = run([
+        sys.executable, "-m", "lerobot_temporalflow.sim.aloha", "record", f"--root={ds_root}", "--task=transfer_cube",
+        f"--num-episodes={a.episodes}", f"--seed={a.seed}", f"--duration={a.duration}", "--overwrite", "--label",
+        "--no-progress", *([] if a.exact_render else ["--fast-render"]),
+    ], out / "record.log")
+    rec = json.loads((ds_root / aloha.RECORDING_META).read_text())
+    lab = LabelStore.open(ds_root).manifest.get("summary", {})
 
     run_dir = out / "train"
     shutil.rmtree(run_dir, ignore_errors=True)
@@ -108,16 +110,16 @@ def main(argv=None) -> dict:
     tr = parse_train_losses(train_log)
     result = {
         "out": str(out), "times_s": {k: round(v, 1) for k, v in times.items()},
-        "scripted": {"attempts": rec.attempts, "kept": rec.num_episodes, "seeds": rec.episode_seeds},
-        "labels": str(lab), "train_first": tr[0] if tr else None, "train_last": tr[-1] if tr else None,
+        "scripted": {"attempts": rec["attempts"], "kept": rec["num_episodes"], "seeds": rec["episode_seeds"]},
+        "labels": lab, "train_first": tr[0] if tr else None, "train_last": tr[-1] if tr else None,
         "eval_successes": f"{sum(successes)}/{len(successes)}", "checkpoint": str(ckpt),
         "video_dir": str(eval_dir / "videos"), "flow_picture": str(picture), "report": str(out / "report.md"),
     }
     lines = [
         "# ALOHA quickstart (transfer cube, two arms)", "",
-        f"- demos: {rec.num_episodes} scripted episodes of {a.duration} steps (scripted success "
-        f"{rec.num_episodes}/{rec.attempts}, seeds {rec.episode_seeds}) -> `{ds_root}`",
-        f"- labels: `{ds_root / 'temporal_flow'}` (aloha_top.yaml, both arms): {lab}",
+        f"- demos: {rec['num_episodes']} scripted episodes of {a.duration} steps (scripted success "
+        f"{rec['num_episodes']}/{rec['attempts']}, seeds {rec['episode_seeds']}) -> `{ds_root}`",
+        f"- labels: `{ds_root / 'temporal_flow'}` (aloha_top.yaml, both arms): {json.dumps(lab)}",
         f"- train: tiny preset, {a.steps} steps, batch {a.batch_size}; first {tr[0] if tr else '-'}; "
         f"last {tr[-1] if tr else '-'}",
         f"- lerobot-eval --env.type=aloha (AlohaTransferCube-v0, {a.eval_length} steps): success "

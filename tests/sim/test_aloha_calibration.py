@@ -184,3 +184,27 @@ def test_base_body_list_must_share_a_parent_and_be_names(tmp_path):
         Embodiment.load(bad)
     assert str(e.value) == (f"{bad}: field `robot.base_body`: expected a body name or a list of body names, "
                             f"got ['vx300s_left', 3]")
+
+
+def _run(args, timeout=300):
+    import subprocess
+    import sys
+
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    res = subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=timeout, env=env, cwd=REPO)
+    assert res.returncode == 0, (res.stdout + res.stderr)[-3000:]
+    return res.stdout
+
+
+def test_calibration_command_prints_the_yaml_camera_block():
+    out = _run(["-m", "lerobot_temporalflow.sim.aloha", "calibration"])
+    text = YAML.read_text()
+    assert out.startswith("camera:\n  key: observation.images.top\n")
+    assert out in text  # the shipped block is this command's output, verbatim
+
+
+def test_scripted_success_benchmark_runs_both_tasks():
+    """benchmarks/aloha_scripted_success.py (README) on one seed: the scripted run and its joint replay succeed on
+    both tasks (the 20-seed figures are in the script's docstring)."""
+    out = _run(["benchmarks/aloha_scripted_success.py", "--seeds", "1"])
+    assert "| transfer_cube | 1/1 | 1/1 |" in out and "| insertion | 1/1 | 1/1 |" in out, out
