@@ -12,7 +12,8 @@ Measured on this 2-core CPU (shared with another job), gym-aloha 0.1.5, MuJoCo 3
 | insertion | 20/20 | 20/20 | [0.84, 1.00] | 80 |
 
 Without the recorder's stiffer weld (gym-aloha's own solimp .25 .25) the end-effector run reached 0/3 cube transfers and
-0/3 insertions on seeds 0-2: the grippers stall short of the mocap targets against the joints' friction.
+0/3 insertions on seeds 0-2: the grippers trail the mocap targets by 1.6-1.8 cm on average (up to 6 cm) against the
+joints' friction, against 1.7 mm (max 6 mm) with MuJoCo's default weld impedance (seed 0, after step 50).
 """
 
 from __future__ import annotations

@@ -188,9 +188,10 @@ def scripted_rollout(task: str, seed: int, *, duration: int = DURATION, render: 
     spec = _task(task)
     poses = object_poses(task, seed)
     ee_physics = _physics(spec.ee_xml, False)
-    # gym-aloha's welds (solimp .25 .25) are too soft against the arms' joint frictionloss (30-60) here: the grippers
-    # stall up to 12 cm short of the mocap targets and no insertion succeeds (measured over seeds 0-5); MuJoCo's
-    # default weld impedance (0.9 -> 0.95) tracks them. Only the scripted run changes; the replay is gym-aloha's.
+    # gym-aloha's welds (solimp .25 .25) are soft against the arms' joint frictionloss (30-60): the grippers trail the
+    # mocap targets by 1.6-1.8 cm on average, up to 6 cm, and no scripted grasp holds (seed 0: both tasks reward 0;
+    # seeds 0-2: 0/3 cube transfers, 0/3 insertions). With MuJoCo's default weld impedance (0.9 -> 0.95) they trail
+    # by 1.7 mm (max 6 mm). Only the scripted run changes; the recorded replay is gym-aloha's own joint task.
     ee_physics.model.eq_solimp[:, :2] = (0.9, 0.95)
     env = _environment(ee_physics, _ee_task(task, poses))
     ts = env.reset()
