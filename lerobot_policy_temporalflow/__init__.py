@@ -1,4 +1,6 @@
 """Discovery shim: LeRobot auto-imports installed distributions named ``lerobot_policy_*``
 (lerobot/utils/import_utils.py, ``register_third_party_plugins``); importing this registers ``temporalflow``."""
 
-import lerobot_temporalflow  # noqa: F401
+from lerobot_temporalflow import register
+
+register()

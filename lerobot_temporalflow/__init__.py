@@ -1,23 +1,30 @@
 """lerobot-temporalflow: TemporalFlow-VLA as a LeRobot plugin.
 
-Importing this package registers the ``temporalflow`` policy type (``--policy.type=temporalflow``), the env types
-``temporalflow_toy`` and ``so101_pickplace``, the rollout inference type ``temporalflow_remote``, and installs the
-dataset hooks that load the history camera at its offsets (see ``dataset_hooks``); LeRobot's torchcodec fallback
-warning becomes one line (see ``video_backend``).
+The top-level names (``TemporalFlowConfig``, ``TemporalFlowPolicy``, ``make_temporalflow_pre_post_processors``)
+load on first use and register the plugin with LeRobot (``plugin.register``: policy, env and inference types,
+dataset hooks). Importing a submodule alone (``lerobot_temporalflow.data.label_cli``) does not import LeRobot's
+policies: the labelling tools start in a few seconds.
 """
 
-from . import dataset_hooks, video_backend
-from .configuration_temporalflow import TemporalFlowConfig
-from .modeling_temporalflow import TemporalFlowPolicy
-from .processor_temporalflow import make_temporalflow_pre_post_processors
-# Env types for lerobot-eval: temporalflow_toy (CI's fast env) and so101_pickplace (SO-101 with a visible goal; its
-# simulator package is imported only when the env is built).
-from .sim import fake_env, so101_env  # noqa: F401
-# --inference.type=temporalflow_remote for lerobot-rollout (robot side of remote serving with history).
-from .inference import remote_client  # noqa: F401
-
-dataset_hooks.install()
-video_backend.install_log_filter()  # LeRobot's torchcodec fallback warning: one line
+from .plugin import register
 
 __version__ = "0.1.0"
-__all__ = ["TemporalFlowConfig", "TemporalFlowPolicy", "make_temporalflow_pre_post_processors", "__version__"]
+__all__ = ["TemporalFlowConfig", "TemporalFlowPolicy", "make_temporalflow_pre_post_processors", "register",
+           "__version__"]
+
+_LAZY = {
+    "TemporalFlowConfig": "configuration_temporalflow",
+    "TemporalFlowPolicy": "modeling_temporalflow",
+    "make_temporalflow_pre_post_processors": "processor_temporalflow",
+}
+
+
+def __getattr__(name):  # PEP 562: the heavy names on first use, registered with LeRobot
+    if name in _LAZY:
+        import importlib
+
+        register()
+        value = getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

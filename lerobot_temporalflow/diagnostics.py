@@ -196,7 +196,7 @@ def load(checkpoint, dataset_root, device: str = "cpu"):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
-    import lerobot_temporalflow  # noqa: F401  registers the policy type
+    import lerobot_policy_temporalflow  # noqa: F401  registers the policy type
 
     from .data.label_store import find_label_store
     from .modeling_temporalflow import _open_label_lookup

@@ -143,7 +143,7 @@ sys.meta_path.insert(0, BrokenTorchcodec())
 def test_without_ffmpeg_a_recording_and_decode_print_one_line(tmp_path):
     code = PRELUDE + f"""
 import numpy as np
-import lerobot_temporalflow
+import lerobot_policy_temporalflow
 from lerobot.configs.default import DatasetConfig
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot_temporalflow.video_backend import announce_video_backend, choose_video_backend

@@ -107,7 +107,7 @@ def offline_action_loss(checkpoint: Path, dataset_root: Path, *, max_frames: int
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
-    import lerobot_temporalflow  # noqa: F401  registers the policy type
+    import lerobot_policy_temporalflow  # noqa: F401  registers the policy type
 
     dataset_root = Path(dataset_root).resolve()
     cfg = PreTrainedConfig.from_pretrained(str(checkpoint))

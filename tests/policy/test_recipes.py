@@ -6,7 +6,7 @@ import draccus
 import pytest
 from lerobot.configs.train import TrainPipelineConfig
 
-import lerobot_temporalflow  # noqa: F401  registers the policy type
+import lerobot_policy_temporalflow  # noqa: F401  registers the policy type
 
 RECIPES = Path(__file__).resolve().parents[2] / "configs" / "train"
 
