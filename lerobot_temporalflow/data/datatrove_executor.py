@@ -41,6 +41,16 @@ except ImportError:  # the `datatrove` extra is not installed: label_with_datatr
     PipelineStep = object
 
 EXTRA_HINT = "pip install 'lerobot_policy_temporalflow[datatrove]'"
+EXECUTORS = ("local", "slurm", "ray")
+
+
+@dataclass
+class RayOptions:
+    """What the Ray executor runs with (datatrove RayPipelineExecutor's arguments of the same names)."""
+
+    address: str | None = None  # ray.init(address=...): None = $RAY_ADDRESS, else a local instance
+    cpus_per_task: int = 1  # also the labelling processes per task
+    mem_per_cpu_gb: float = 2
 
 
 @dataclass
@@ -227,11 +237,55 @@ def _reconcile_markers(stage_dir: Path, parts: Path, episodes, tasks: int, job: 
     return todo
 
 
+def _label_on_ray(label: dict, opts: RayOptions, tasks, workers, allow_short_episodes, wait, skip_bad_episodes, logs,
+                  frames_todo, todo, root, embodiment_yaml, intervals, params) -> LabelSummary:
+    """The label stage on datatrove's RayPipelineExecutor (a task that fails is resubmitted by it, three times at
+    most), then the merge in this process. Not datatrove's `depends=`: its dependent stage polls forever for a task
+    that never completes; here incomplete tasks after the run are one TaskLostError naming them and their logs."""
+    try:
+        import ray as ray_lib
+        from datatrove.executor.ray import RayPipelineExecutor
+    except ImportError as e:
+        raise ImportError("--executor ray needs ray: pip install 'lerobot_policy_temporalflow[ray]'") from e
+    from datatrove.executor import LocalPipelineExecutor
+
+    started = not ray_lib.is_initialized()
+    if started:  # a cluster at --ray-address / $RAY_ADDRESS, else a local instance for this run
+        ray_lib.init(address=opts.address, include_dashboard=False, log_to_driver=False)
+    try:
+        reports = logs / "label" / "skipped"
+        label_exec = RayPipelineExecutor(
+            [LabelEpisodeShard(**label, num_workers=opts.cpus_per_task, allow_short_episodes=allow_short_episodes,
+                               wait=wait, skip_bad_episodes=skip_bad_episodes, report_dir=reports)],
+            tasks=tasks, workers=workers or tasks, cpus_per_task=opts.cpus_per_task,
+            mem_per_cpu_gb=opts.mem_per_cpu_gb, logging_dir=str(logs / "label"))
+        t0 = time.perf_counter()
+        label_exec.run()
+        dt = time.perf_counter() - t0
+    finally:
+        if started:
+            ray_lib.shutdown()
+    if missing := label_exec.get_incomplete_ranks(range(tasks)):
+        raise TaskLostError(
+            f"datatrove tasks {missing} did not complete on Ray (each was retried by datatrove); finished tasks "
+            f"and episodes are kept: run the same command again to resume. Their logs: "
+            + ", ".join(str(logs / "label" / "logs" / f"task_{r:05d}.log") for r in missing))
+    merge_step = MergeLabelParts(**label, wait=wait)
+    merge_step.fps = frames_todo / dt if frames_todo and dt > 0 else 0.0
+    (logs / "merge" / "completions" / "00000").unlink(missing_ok=True)
+    LocalPipelineExecutor([merge_step], tasks=1, workers=1, logging_dir=str(logs / "merge")).run()
+    s = label_dataset(root, embodiment_yaml, intervals=intervals, params=params, num_workers=1, progress=False)
+    skipped = sorted({(int(e), why) for f in (reports.glob("skipped_*.json") if reports.is_dir() else ())
+                      for e, why in json.loads(f.read_text())})
+    return replace(s, labelled_episodes=len(todo), frames_per_s=merge_step.fps, skipped_episodes=skipped or None)
+
+
 def label_with_datatrove(dataset_root_or_repo, embodiment_yaml, *, executor: str = "local", tasks: int = 1,
                          workers: int | None = None, num_workers: int | None = None, intervals=FLOW_INTERVALS,
                          params_overrides: dict | None = None, overwrite: bool = False,
                          allow_short_episodes: bool = False, logging_dir=None, slurm: SlurmOptions | None = None,
-                         wait: bool = False, skip_bad_episodes: bool = False) -> LabelSummary | str:
+                         wait: bool = False, skip_bad_episodes: bool = False, ray: RayOptions | None = None,
+                         ) -> LabelSummary | str:
     """Label a dataset through datatrove: `tasks` episode shards, then the merge as a dependent stage.
 
     executor="local": datatrove tasks (LocalPipelineExecutor, one rank each) in `workers` watched processes at a
@@ -248,8 +302,8 @@ def label_with_datatrove(dataset_root_or_repo, embodiment_yaml, *, executor: str
     except ImportError as e:
         raise ImportError(f"--executor {executor} --tasks {tasks} runs on datatrove, which is not installed: "
                           f"{EXTRA_HINT}") from e
-    if executor not in ("local", "slurm"):
-        raise ValueError(f"executor={executor!r}: expected 'local' or 'slurm'")
+    if executor not in EXECUTORS:
+        raise ValueError(f"executor={executor!r}: expected one of {', '.join(EXECUTORS)}")
     if tasks < 1:
         raise ValueError(f"--tasks {tasks}: must be >= 1")
     if executor == "slurm" and slurm is None:
@@ -306,6 +360,10 @@ def label_with_datatrove(dataset_root_or_repo, embodiment_yaml, *, executor: str
                           for e, why in json.loads(f.read_text())})
         return replace(s, labelled_episodes=len(todo), frames_per_s=merge_step.fps, skipped_episodes=skipped or None)
 
+    if executor == "ray":
+        return _label_on_ray(label, ray or RayOptions(), tasks, workers, allow_short_episodes, wait, skip_bad_episodes,
+                             logs, frames_todo, todo, root, embodiment_yaml, intervals, params)
+
     env = slurm.env_command or (f"source {Path(sys.prefix) / 'bin' / 'activate'}"
                                 if (Path(sys.prefix) / "bin" / "activate").is_file() else None)
     common = dict(time=slurm.time, partition=slurm.partition, qos=slurm.qos, env_command=env,
@@ -324,4 +382,5 @@ def label_with_datatrove(dataset_root_or_repo, embodiment_yaml, *, executor: str
             f"(job {merge_exec.job_id}, after the labelling job succeeds); launch scripts and logs in {logs}")
 
 
-__all__ = ["LabelEpisodeShard", "MergeLabelParts", "SlurmOptions", "TaskLostError", "label_with_datatrove"]
+__all__ = ["LabelEpisodeShard", "MergeLabelParts", "RayOptions", "SlurmOptions", "TaskLostError",
+           "label_with_datatrove"]

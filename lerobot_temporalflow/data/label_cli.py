@@ -4,6 +4,7 @@
     lerobot-temporalflow-label ROOT EMB --num-shards 8 --shard-index $SLURM_ARRAY_TASK_ID   # job array, parts only
     lerobot-temporalflow-label ROOT EMB --merge-only                                         # after all shards
     lerobot-temporalflow-label ROOT EMB --tasks 16 --executor slurm --partition cpu    # datatrove: shards + merge
+    lerobot-temporalflow-label ROOT EMB --tasks 16 --executor ray --cpus-per-task 4    # datatrove on a Ray cluster
 
 Errors end the run with one line on stderr and exit status 2; finished episodes are kept, so rerunning the same
 command resumes (a lost worker, a full disk, another labeller holding the dataset's lock).
@@ -49,15 +50,18 @@ def build_parser() -> argparse.ArgumentParser:
     d = p.add_argument_group(
         "datatrove executors", "label in --tasks episode shards on datatrove, then merge as a dependent stage (one "
         "command; the `datatrove` extra). --executor local with --tasks 1 (the default) is the run above, no datatrove")
-    d.add_argument("--executor", choices=("local", "slurm"), default="local")
+    d.add_argument("--executor", choices=("local", "slurm", "ray"), default="local")
     d.add_argument("--tasks", type=int, default=1, help="episode shards (datatrove tasks), default 1")
-    d.add_argument("--workers", type=int, default=None, help="local: tasks at a time (default: min(tasks, cores))")
+    d.add_argument("--workers", type=int, default=None, help="local / ray: tasks at a time (default: local min(tasks, cores), ray all)")
     d.add_argument("--logging-dir", default=None,
                    help="datatrove logs + completion markers (default: ROOT/temporal_flow/datatrove/<job>-<N>tasks)")
     d.add_argument("--partition", help="slurm: partition (required for --executor slurm)")
     d.add_argument("--time", default="04:00:00", help="slurm: time limit per task (default 04:00:00)")
-    d.add_argument("--cpus-per-task", type=int, default=4, help="slurm: CPUs = labelling processes per task")
-    d.add_argument("--mem-per-cpu-gb", type=int, default=2, help="slurm: memory per CPU in GB")
+    d.add_argument("--cpus-per-task", type=int, default=None,
+                   help="slurm / ray: CPUs = labelling processes per task (default: 4 on slurm, 1 on ray)")
+    d.add_argument("--mem-per-cpu-gb", type=int, default=2, help="slurm / ray: memory per CPU in GB")
+    d.add_argument("--ray-address", default=None,
+                   help="ray: the cluster to join (default: $RAY_ADDRESS, else a local Ray instance for this run)")
     d.add_argument("--qos", default=None, help="slurm: QOS (default: the partition's)")
     d.add_argument("--job-name", default="temporalflow-label", help="slurm: job name (the merge job adds -merge)")
     d.add_argument("--env-command", default=None, help="slurm: shell line that activates the environment "
@@ -68,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _datatrove(args, over) -> str:
-    from lerobot_temporalflow.data.datatrove_executor import SlurmOptions, label_with_datatrove
+    from lerobot_temporalflow.data.datatrove_executor import RayOptions, SlurmOptions, label_with_datatrove
 
     if args.num_shards != 1 or args.merge_only:
         raise ValueError("--num-shards/--shard-index/--merge-only are the job-array way without datatrove; with "
@@ -80,14 +84,15 @@ def _datatrove(args, over) -> str:
         bad = [a for a in args.sbatch_arg if "=" not in a]
         if bad:
             raise ValueError(f"--sbatch-arg {bad[0]!r}: expected KEY=VALUE (e.g. account=myproj)")
-        slurm = SlurmOptions(partition=args.partition, time=args.time, cpus_per_task=args.cpus_per_task,
+        slurm = SlurmOptions(partition=args.partition, time=args.time, cpus_per_task=args.cpus_per_task or 4,
                              mem_per_cpu_gb=args.mem_per_cpu_gb, qos=args.qos, job_name=args.job_name,
                              env_command=args.env_command, sbatch_args=dict(a.split("=", 1) for a in args.sbatch_arg))
     return str(label_with_datatrove(
         args.dataset, args.embodiment, executor=args.executor, tasks=args.tasks, workers=args.workers,
         num_workers=args.num_workers, intervals=args.intervals, params_overrides=over, overwrite=args.overwrite,
         allow_short_episodes=args.allow_short_episodes, logging_dir=args.logging_dir, slurm=slurm, wait=args.wait,
-        skip_bad_episodes=args.skip_bad_episodes))
+        skip_bad_episodes=args.skip_bad_episodes,
+        ray=RayOptions(args.ray_address, args.cpus_per_task or 1, args.mem_per_cpu_gb) if args.executor == "ray" else None))
 
 
 def main(argv=None) -> int:

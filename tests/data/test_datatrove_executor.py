@@ -139,6 +139,19 @@ def test_cli_one_killed_task_stops_the_run_then_resumes(labelled_reference, data
     _same_sidecar(labelled_reference[0], dataset_copy)
 
 
+@pytest.mark.slow
+def test_cli_ray_executor_writes_todays_sidecar(labelled_reference, dataset_copy):
+    pytest.importorskip("ray")
+    res = _cli(dataset_copy, LIBERO_YAML, "--executor", "ray", "--tasks", "2", "--cpus-per-task", "1", "--no-progress",
+               env={**os.environ, "RAY_ADDRESS": ""})  # a local Ray instance for this run
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "78 frames in 3 episodes (3 labelled now)" in res.stdout, res.stdout
+    _same_sidecar(labelled_reference[0], dataset_copy)
+    logs = next((dataset_copy / "temporal_flow" / "datatrove").glob("*-2tasks"))
+    assert sorted(p.name for p in (logs / "label" / "completions").iterdir()) == ["00000", "00001"]
+    assert json.loads((logs / "label" / "stats.json").read_text())  # datatrove's merged stats of both Ray tasks
+
+
 FAKE_SBATCH = """#!/bin/bash
 # records what would be submitted: its arguments and the script, then answers like sbatch
 n=$(( $(ls "$SBATCH_RECORD" | grep -c '\\.sh$') + 1 ))
