@@ -9,7 +9,8 @@ colour -> report.md. Every stage is timed.
 Software rendering is the cost here: gym-aloha's env renders three 640x480 cameras per step, so the evaluation
 episode is cut to --eval-length steps (a 200-step demo completes the hand-over after ~160), and the demos are
 recorded at --duration steps with --fast-render (see lerobot_temporalflow/sim/aloha.py). Measured here (2-core CPU
-shared with another job) at the defaults: 7 min 25 s wall (record 253 s, label 3 s, train 94 s, eval 57 s). A few hundred
+shared with another job) at the defaults: 7 min 25 s wall (record 253 s, label 3 s, train 94 s, eval 57 s); 13.5 min
+at load average 5. A few hundred
 training steps on a handful of demos do not make a policy that transfers the cube: the point is the loop, and the
 success it reports is lerobot-eval's own. Eval seeds start at 100000, far from the demos' seeds (the layout of seed
 s is the same in both).
