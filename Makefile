@@ -27,8 +27,11 @@ $(VENV)/.installed: pyproject.toml
 
 venv: $(VENV)/.installed
 
+# Two pytest workers (pytest-xdist), one test file each at a time (--dist loadfile: a file's tests share fixtures
+# and some assert on the processes they start); most tests wait on subprocesses, so two keep both CI cores busy.
+TEST_WORKERS ?= 2
 test: venv
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 quickstart: venv
 	$(PY) examples/quickstart.py
