@@ -23,7 +23,20 @@ seed 0: 6 sampled frames; true calibration score 0.7475; reprojection = mean dis
 | 30, 3 | 17.5 | 0.316 | 0.752 | 7.3, 0.54 | 4.3 / 5.9 | 0.56 |
 | 30, 3 | 17.8 | 0.383 | 0.754 | 16.3, 0.98 | 11.6 / 11.6 | 0.65 |
 
-The score ranks the true calibration above every perturbed one, and --refine brings the robot back to 0.4-0.9 px
+LIBERO agentview, 256x256 (recorded with `python -m lerobot_temporalflow.sim.libero record --root outputs/libero_check
+--tasks libero_spatial:0 --num-episodes 2`, then `python benchmarks/calibration_check_sim.py --root outputs/libero_check
+--embodiment configs/embodiments/libero_panda_agentview.yaml --frames 3 --dirs 1`, 2026-12-16, CPU shared with the test
+suite; true calibration score 0.6891 over 6 frames):
+
+| perturbation (mm, deg) | reproj. px | score | refined score | recovered error (mm, deg) | of it depth / lateral mm | reproj. px after |
+|---|---|---|---|---|---|---|
+| 10, 1 | 2.56 | 0.442 | 0.697 | 4.09, 0.226 | 3.22 / 2.51 | 0.35 |
+| 20, 2 | 11.25 | 0.327 | 0.702 | 4.03, 0.051 | 3.52 / 1.96 | 0.36 |
+| 30, 3 | 12.57 | 0.302 | 0.702 | 3.12, 0.093 | 3.06 / 0.63 | 0.33 |
+
+On LIBERO the true calibration scores above every perturbed one and --refine meets 5 mm / 0.5 deg (the arm fills
+much more of the 256x256 frame). On SO-101 the score ranks the true calibration above every perturbed one, and
+--refine brings the robot back to 0.4-0.9 px
 of where the true camera draws it, but it does not meet 5 mm / 0.5 deg in pose on these 128x128 frames: the fit
 trades rotation against translation (the same image to within a pixel), and depth scales a ~30 px arm by < 1 %.
 """
