@@ -105,7 +105,20 @@ def object_poses(task: str, seed: int) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------------- gym-aloha tasks
+def load_triton_before_egl() -> None:
+    """Import triton (torch._dynamo does, e.g. through LeRobot's dataset code) before dm_control loads EGL.
+
+    Mesa's software EGL and triton each load their own LLVM; importing triton after dm_control has loaded EGL (its
+    import does, with MUJOCO_GL=egl) segfaults the process (reproduced here: dm_control, a render, then
+    `import triton` -> SIGSEGV); triton first works. Call it before the first gym-aloha / dm_control import."""
+    import importlib.util
+
+    if importlib.util.find_spec("triton") is not None:
+        import triton  # noqa: F401
+
+
 def _physics(xml: str, fast_render: bool):
+    load_triton_before_egl()
     from dm_control import mujoco
 
     physics = mujoco.Physics.from_xml_path(str(assets_dir() / xml))
@@ -181,6 +194,7 @@ class ScriptedRollout:
 def scripted_rollout(task: str, seed: int, *, duration: int = DURATION, render: bool = False,
                      fast_render: bool = False) -> ScriptedRollout:
     """Script in the end-effector task, then replay its joint trajectory in the joint task (see module doc)."""
+    load_triton_before_egl()
     import gym_aloha.tasks.sim as joint_sim
     from gym_aloha.constants import normalize_puppet_gripper_position
     from lerobot.sim.integrations.gym import canonical_observation

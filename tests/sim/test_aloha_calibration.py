@@ -11,6 +11,9 @@ import pytest
 
 pytest.importorskip("gym_aloha")
 os.environ.setdefault("MUJOCO_GL", "egl")
+from lerobot_temporalflow.sim.aloha import load_triton_before_egl  # noqa: E402
+
+load_triton_before_egl()  # these tests render through EGL in the pytest process; later LeRobot imports load triton
 
 REPO = Path(__file__).resolve().parents[2]
 YAML = REPO / "configs" / "embodiments" / "aloha_top.yaml"
