@@ -247,7 +247,6 @@ def _label_on_ray(label: dict, opts: RayOptions, tasks, workers, allow_short_epi
         from datatrove.executor.ray import RayPipelineExecutor
     except ImportError as e:
         raise ImportError("--executor ray needs ray: pip install 'lerobot_policy_temporalflow[ray]'") from e
-    from datatrove.executor import LocalPipelineExecutor
 
     started = not ray_lib.is_initialized()
     if started:  # a cluster at --ray-address / $RAY_ADDRESS, else a local instance for this run
@@ -270,14 +269,26 @@ def _label_on_ray(label: dict, opts: RayOptions, tasks, workers, allow_short_epi
             f"datatrove tasks {missing} did not complete on Ray (each was retried by datatrove); finished tasks "
             f"and episodes are kept: run the same command again to resume. Their logs: "
             + ", ".join(str(logs / "label" / "logs" / f"task_{r:05d}.log") for r in missing))
+    return _merge_here(label, wait, logs, frames_todo / dt if frames_todo and dt > 0 else 0.0, len(todo), root,
+                       embodiment_yaml, intervals, params)
+
+
+def _merge_here(label: dict, wait, logs: Path, fps: float, labelled_now: int, root, embodiment_yaml, intervals,
+                params) -> LabelSummary:
+    """After a local or Ray label stage: the merge as the next stage in this process (a LocalPipelineExecutor, not a
+    `depends=` dependent), then this run's summary with every task's skipped episodes."""
+    from datatrove.executor import LocalPipelineExecutor
+
     merge_step = MergeLabelParts(**label, wait=wait)
-    merge_step.fps = frames_todo / dt if frames_todo and dt > 0 else 0.0
-    (logs / "merge" / "completions" / "00000").unlink(missing_ok=True)
+    merge_step.fps = fps
+    (logs / "merge" / "completions" / "00000").unlink(missing_ok=True)  # the sidecar is gone: merge again
     LocalPipelineExecutor([merge_step], tasks=1, workers=1, logging_dir=str(logs / "merge")).run()
+    # labelling's own summary of the merged sidecar (its no-op path reads the manifest), for this run
     s = label_dataset(root, embodiment_yaml, intervals=intervals, params=params, num_workers=1, progress=False)
+    reports = logs / "label" / "skipped"  # LabelEpisodeShard's report_dir
     skipped = sorted({(int(e), why) for f in (reports.glob("skipped_*.json") if reports.is_dir() else ())
                       for e, why in json.loads(f.read_text())})
-    return replace(s, labelled_episodes=len(todo), frames_per_s=merge_step.fps, skipped_episodes=skipped or None)
+    return replace(s, labelled_episodes=labelled_now, frames_per_s=fps, skipped_episodes=skipped or None)
 
 
 def label_with_datatrove(dataset_root_or_repo, embodiment_yaml, *, executor: str = "local", tasks: int = 1,
@@ -348,17 +359,9 @@ def label_with_datatrove(dataset_root_or_repo, embodiment_yaml, *, executor: str
         dt = time.perf_counter() - t0
         if missing := label_exec.get_incomplete_ranks(range(tasks)):  # should not happen: every task returned 0
             raise RuntimeError(f"datatrove tasks {missing} have no completion marker in {logs / 'label'}")
-        merge_step = MergeLabelParts(**label, wait=wait)
-        merge_step.fps = frames_todo / dt if frames_todo and dt > 0 else 0.0
         # the label stage ran above (label_exec was never .run()): the merge is the next stage, not a dependent
-        merge_exec = LocalPipelineExecutor([merge_step], tasks=1, workers=1, logging_dir=str(logs / "merge"))
-        (logs / "merge" / "completions" / "00000").unlink(missing_ok=True)  # the sidecar is gone: merge again
-        merge_exec.run()
-        # labelling's own summary of the merged sidecar (its no-op path reads the manifest), for this run
-        s = label_dataset(root, embodiment_yaml, intervals=intervals, params=params, num_workers=1, progress=False)
-        skipped = sorted({(int(e), why) for f in (reports.glob("skipped_*.json") if reports.is_dir() else ())
-                          for e, why in json.loads(f.read_text())})
-        return replace(s, labelled_episodes=len(todo), frames_per_s=merge_step.fps, skipped_episodes=skipped or None)
+        return _merge_here(label, wait, logs, frames_todo / dt if frames_todo and dt > 0 else 0.0, len(todo), root,
+                           embodiment_yaml, intervals, params)
 
     if executor == "ray":
         return _label_on_ray(label, ray or RayOptions(), tasks, workers, allow_short_episodes, wait, skip_bad_episodes,
