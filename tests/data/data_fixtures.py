@@ -1,6 +1,8 @@
 """Shared builders for the data tests: a tiny LIBERO-like LeRobotDataset."""
 
 import os
+import signal
+import time
 from pathlib import Path
 
 import numpy as np
@@ -89,3 +91,18 @@ def forked_children(pid, comm_prefix=None) -> list[int]:
                                           (comm or "").startswith(comm_prefix)):
                 out.append(int(entry))
     return out
+
+
+def kill_first_child(proc, comm_prefix=None, deadline_s: float = 300) -> int | None:
+    """SIGKILL the first of forked_children(proc.pid, comm_prefix) to appear while `proc` runs; its pid, or None
+    after `deadline_s` (start-up alone takes minutes on a loaded 2-core machine)."""
+    deadline = time.time() + deadline_s
+    while time.time() < deadline and proc.poll() is None:
+        for kid in forked_children(proc.pid, comm_prefix=comm_prefix):
+            try:
+                os.kill(kid, signal.SIGKILL)
+            except ProcessLookupError:
+                continue
+            return kid
+        time.sleep(0.005)
+    return None

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from data_fixtures import LIBERO_YAML, forked_children
+from data_fixtures import LIBERO_YAML, kill_first_child
 
 from lerobot_temporalflow.data.datatrove_executor import TASK_COMM, label_with_datatrove
 from lerobot_temporalflow.data.label_store import LabelStore
@@ -115,16 +115,7 @@ def test_cli_one_killed_task_stops_the_run_then_resumes(labelled_reference, data
     died, in one line, and the rerun finishes bit-identical."""
     args = [str(LABEL_CLI), str(dataset_copy), str(LIBERO_YAML), "--tasks", "3", "--workers", "2", "--no-progress"]
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline, killed = time.time() + 300, None  # start-up takes minutes on a loaded 2-core machine
-    while time.time() < deadline and killed is None and proc.poll() is None:
-        for kid in forked_children(proc.pid, comm_prefix=TASK_COMM):
-            try:
-                os.kill(kid, signal.SIGKILL)
-            except ProcessLookupError:
-                continue
-            killed = kid
-            break
-        time.sleep(0.005)
+    killed = kill_first_child(proc, comm_prefix=TASK_COMM)
     assert killed is not None, "no datatrove task process appeared"
     out, err = proc.communicate(timeout=300)
     assert proc.returncode == 2, (out, err[-3000:])

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 import yaml
-from data_fixtures import EPISODE_LENGTHS, LIBERO_YAML, REPO, forked_children, rewrite_column
+from data_fixtures import EPISODE_LENGTHS, LIBERO_YAML, REPO, kill_first_child, rewrite_column
 
 from lerobot_temporalflow.data.embodiment import Embodiment, EmbodimentError
 from lerobot_temporalflow.data.label_store import LabelStore, read_columns
@@ -248,17 +248,7 @@ def test_cli_worker_sigkilled_mid_episode_exits_2_with_one_line(dataset_copy):
     exe = [str(LABEL_CLI)] if LABEL_CLI.exists() else [sys.executable, "-m", "lerobot_temporalflow.data.label_cli"]
     proc = subprocess.Popen([*exe, str(dataset_copy), str(LIBERO_YAML), "--num-workers", "2", "--no-progress"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 300  # start-up alone takes minutes on a loaded 2-core machine
-    killed = None
-    while time.time() < deadline and killed is None and proc.poll() is None:
-        for kid in forked_children(proc.pid):
-            try:
-                os.kill(kid, signal.SIGKILL)
-            except ProcessLookupError:
-                continue
-            killed = kid
-            break
-        time.sleep(0.005)
+    killed = kill_first_child(proc)
     assert killed is not None, "no worker process appeared"
     kids = [killed]
     out, err = proc.communicate(timeout=120)  # the old Pool hung here forever
