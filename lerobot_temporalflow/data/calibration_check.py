@@ -13,6 +13,8 @@ segmentation of the recorded images. Per sampled frame t (and its predecessor s 
           (OpenCV Canny): the robot's outline lies on image edges.
 
 score = mean over frames of (motion + edges) / 2, in [0, 1]. Below ALIGNMENT_WARNING it warns what to check.
+A simulated recording that carries the simulator's own robot masks (meta/sim_robot_masks, data/sim_masks.py) also
+gets the IoU of the rendered silhouette with them, and a warning below SIM_IOU_WARNING.
 --refine maximises the score over the camera extrinsics (6-DoF; with --fit-intrinsics also fx, fy) from the YAML's
 guess (Nelder-Mead, coarse-to-fine blur) and writes the corrected YAML next to the original, never over it.
 """
@@ -34,6 +36,9 @@ import numpy as np  # noqa: E402
 # Measured in simulation (data/LABELLING.md, "Checking a calibration"): the true calibration scores 0.5-0.7 on
 # SO-101 and LIBERO; a 3 cm / 3 degree error already costs ~0.1-0.2; an unrelated pose scores < 0.3.
 ALIGNMENT_WARNING = 0.4
+# Simulated recordings carry the simulator's robot masks (data/sim_masks.py): the shipped sim calibrations reach
+# IoU >= 0.95 on the check plane (tests/sim), a 1 cm / 1 degree error on SO-101's 128 px frames already ~0.8.
+SIM_IOU_WARNING = 0.9
 SIGMA_PX = 1.5  # blur / edge tolerance at the check's plane resolution
 # Vertex-clustering cell for the check's renders: the score renders hundreds of silhouettes per --refine, and robot
 # meshes carry up to ~400k triangles (SO-101's STLs); 2 mm moves an outline by < 1 mm, well below a check-plane pixel.
@@ -203,35 +208,63 @@ def pose_error(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     return float(np.linalg.norm(ca - cb) * 1e3), float(np.degrees(ang))
 
 
+def robot_pivot(samples: list[Sample], T_cam_from_base: np.ndarray) -> np.ndarray:
+    """(3,) mean position of the robot's links over the samples, in the camera frame of ``T_cam_from_base``."""
+    origins = np.concatenate([s.T_links[:, :, 3] for s in samples])  # (S*L, 4) homogeneous link origins, base frame
+    return (origins @ T_cam_from_base.T)[:, :3].mean(axis=0)
+
+
 def refine(scorer: Scorer, T0: np.ndarray, K0: np.ndarray, fit_intrinsics: bool = False, max_evals: int = 600):
     """Maximise the score from (T0, K0): Nelder-Mead over the 6-DoF correction (+ fx, fy scale), first at a wide
-    blur (basin), then at the check's own. Returns (T, K, score)."""
+    blur (basin), then at the check's own, restarted from its best point while that still gains. Returns
+    (T, K, score).
+
+    The rotation turns the camera about the robot (``robot_pivot``), not about its own centre: turning about the
+    centre by 1 deg moves a robot 0.5 m away ~9 mm across the image, which a lateral shift of the camera undoes, and
+    Nelder-Mead crawls along that diagonal valley (measured: stuck 20+ mm off on 256 px SO-101 frames). About the
+    robot, a rotation and a shift change the picture independently.
+    """
     from scipy.optimize import minimize
+    from scipy.spatial.transform import Rotation
 
     n = 8 if fit_intrinsics else 6
     scale = np.r_[np.full(3, np.radians(1.0)), np.full(3, 0.01), np.full(2, 0.01)][:n]  # 1 deg, 1 cm, 1 %
+    pivot = robot_pivot(scorer.samples, T0)
 
     def unpack(z):
         x = z * scale
+        D = np.eye(4)  # camera-frame correction p -> R (p - pivot) + pivot + t
+        D[:3, :3] = Rotation.from_rotvec(x[:3]).as_matrix()
+        D[:3, 3] = pivot - D[:3, :3] @ pivot + x[3:6]
         K = K0.copy()
         if fit_intrinsics:
             K[0, 0] *= 1 + x[6]
             K[1, 1] *= 1 + x[7]
-        return perturb(T0, x), K
+        return D @ T0, K
 
     def loss(z):
         T, K = unpack(z)
         return -scorer.score(camera_with(scorer.emb, T, K))
 
-    z = np.zeros(n)
-    base_sigma = scorer.sigma
-    for sigma, init in ((4 * base_sigma, 3.0), (2 * base_sigma, 1.0), (base_sigma, 0.3)):
-        scorer.set_sigma(sigma)
+    def search(z, init, evals):
         simplex = np.vstack([z, z + init * np.eye(n)])
         res = minimize(loss, z, method="Nelder-Mead",
-                       options={"initial_simplex": simplex, "maxfev": max_evals // 3, "xatol": 0.02, "fatol": 1e-5})
-        z = res.x
+                       options={"initial_simplex": simplex, "maxfev": evals, "xatol": 0.02, "fatol": 1e-5})
+        return res.x, -res.fun
+
+    z = np.zeros(n)
+    base_sigma = scorer.sigma
+    budget = max_evals // 4
+    for sigma, init in ((4 * base_sigma, 3.0), (2 * base_sigma, 1.0)):
+        scorer.set_sigma(sigma)
+        z, _ = search(z, init, budget)
     scorer.set_sigma(base_sigma)
+    z, best = search(z, 0.3, budget)
+    for _ in range(3):  # a fresh simplex leaves a collapsed one's dead end
+        z_new, s_new = search(z, 0.3, budget // 2)
+        if s_new <= best + 1e-4:
+            break
+        z, best = z_new, s_new
     T, K = unpack(z)
     return T, K, scorer.score(camera_with(scorer.emb, T, K))
 
@@ -340,10 +373,34 @@ class CheckResult:
     refined_yaml: Path | None = None
     refined_score: float | None = None
     videos: list = field(default_factory=list)
+    sim_iou: float | None = None  # silhouette vs the simulator's robot segmentation (sim recordings only)
+    refined_sim_iou: float | None = None
 
     @property
     def ok(self) -> bool:
-        return self.score >= ALIGNMENT_WARNING
+        return self.score >= ALIGNMENT_WARNING and (self.sim_iou is None or self.sim_iou >= SIM_IOU_WARNING)
+
+
+def simulator_iou(root, emb, samples: list[Sample], silhouettes) -> float | None:
+    """Mean IoU over the samples of the rendered silhouette at t with the simulator's own robot segmentation of that
+    frame (data/sim_masks.py), both on the check plane; None when the dataset carries no simulator masks."""
+    import torch
+
+    from lerobot_temporalflow.data.sim_masks import iou, read_robot_masks
+    from lerobot_temporalflow.flow.policy_plane import ImageTransform, transform_image
+
+    masks = read_robot_masks(root, emb.camera_key)
+    if masks is None:
+        return None
+    missing = [s.index for s in samples if s.index not in masks]
+    if missing:
+        raise ValueError(f"{root}: the simulator's robot masks for {emb.camera_key!r} lack frame {missing[0]}")
+    out = []
+    for s, (sil, _) in zip(samples, silhouettes, strict=True):
+        m = torch.from_numpy(masks[s.index].astype(np.float32))[None, None].expand(1, 3, -1, -1)  # (1, 3, H, W)
+        plane = transform_image(m, ImageTransform((), size=sil.shape[0]))[0, 0].numpy() > 0.5  # as the images
+        out.append(iou(sil, plane))
+    return float(np.mean(out))
 
 
 def check(dataset, embodiment_yaml, *, episodes=None, frames: int = 4, gap: int = 8, out=None, video: bool = False,
@@ -363,12 +420,14 @@ def check(dataset, embodiment_yaml, *, episodes=None, frames: int = 4, gap: int 
     tiles = [overlay(s, a) for s, (a, _) in zip(samples, sils)]
     labels = [f"ep {s.episode} idx {s.index}" for s in samples]
     res = CheckResult(score, float(np.nanmean(motion)) if np.isfinite(motion).any() else float("nan"),
-                      float(edges.mean()), len(samples), out / f"check_{emb.path.stem}.png")
+                      float(edges.mean()), len(samples), out / f"check_{emb.path.stem}.png",
+                      sim_iou=simulator_iou(root, emb, samples, sils))
     if do_refine:
         T, K, after = refine(scorer, emb.T_cam_from_base, emb.K, fit_intrinsics)
         res.refined_yaml = write_refined_yaml(emb, T, K if fit_intrinsics else None, score, after)
         res.refined_score = after
         sils = scorer.silhouettes(camera_with(emb, T, K))
+        res.refined_sim_iou = simulator_iou(root, emb, samples, sils)
         tiles += [overlay(s, a) for s, (a, _) in zip(samples, sils)]
         labels += [f"refined ep {s.episode} idx {s.index}" for s in samples]
     write_png(res.picture, picture_grid(tiles, labels))
@@ -407,16 +466,23 @@ def main(argv=None) -> int:
         return 2
     print(f"alignment score {res.score:.3f} (motion {res.motion:.3f}, edges {res.edges:.3f}) over {res.frames} "
           f"frames; picture {res.picture}")
+    if res.sim_iou is not None:
+        print(f"simulator segmentation IoU {res.sim_iou:.3f} (rendered silhouette vs the recorder's robot masks)")
     for v in res.videos:
         print(f"video {v}")
-    if not res.ok:
+    if res.sim_iou is not None and res.sim_iou < SIM_IOU_WARNING:
+        print(f"WARNING: simulator segmentation IoU {res.sim_iou:.3f} < {SIM_IOU_WARNING}: {args.embodiment} does "
+              f"not draw the robot where the simulator did; check the camera and base pose against the scene",
+              file=sys.stderr)
+    if res.score < ALIGNMENT_WARNING:
         print(f"WARNING: alignment score {res.score:.3f} < {ALIGNMENT_WARNING}: the rendered robot does not sit on "
               f"the recorded one. Check the camera K against the stored image resolution (K is for "
               f"{args.embodiment}'s width x height), T_cam_from_base in OpenCV axes (x right, y down, z forward; a "
               f"ROS/OpenGL camera needs diag(1, -1, -1)), and image_ops (a flipped or rotated stored image); "
               f"look at {res.picture}, or try --refine", file=sys.stderr)
     if res.refined_yaml is not None:
-        print(f"refined: alignment score {res.refined_score:.3f}; wrote {res.refined_yaml}")
+        iou = "" if res.refined_sim_iou is None else f", simulator segmentation IoU {res.refined_sim_iou:.3f}"
+        print(f"refined: alignment score {res.refined_score:.3f}{iou}; wrote {res.refined_yaml}")
     return 0
 
 

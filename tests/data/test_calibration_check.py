@@ -45,16 +45,21 @@ def rendered_dataset(tmp_path_factory):
         "labels.joint_pos": {"dtype": "float32", "shape": (6,), "names": NAMES},
     }
     ds = LeRobotDataset.create(repo_id="local/rendered", fps=10, features=features, root=root, use_videos=False)
+    masks = []  # what a simulation recorder stores: the robot's pixels of every frame
     for ep in range(2):
         q = SO101_HOME + np.cumsum(rng.normal(0, 0.08, (20, 6)), 0)
         for t in range(20):
             link = ren.render_camera(cam, emb.robot.fk(q[t][None])[0]).link
+            masks.append(link >= 0)
             img = bg.copy()
             img[link >= 0] = shade[link[link >= 0]].astype(np.uint8)
             ds.add_frame({"observation.images.front": np.repeat(img[..., None], 3, -1),
                           "labels.joint_pos": q[t].astype(np.float32), "task": "move"})
         ds.save_episode()
     ds.finalize()
+    from lerobot_temporalflow.data.sim_masks import write_robot_masks
+
+    write_robot_masks(root, "observation.images.front", np.arange(len(masks)), np.stack(masks))
     return root
 
 
@@ -108,11 +113,46 @@ def test_refine_raises_the_score_and_writes_a_yaml_beside_the_original(rendered_
     assert res.returncode == 0, res.stderr  # through the console script
     assert bad.read_text() == before
     score = float(next(ln for ln in res.stdout.splitlines() if ln.startswith("alignment score")).split()[2])
-    after = float(next(ln for ln in res.stdout.splitlines() if ln.startswith("refined:")).split()[3].rstrip(";"))
+    after = float(next(ln for ln in res.stdout.splitlines() if ln.startswith("refined:")).split()[3].rstrip(";,"))
     assert after > score + 0.05, (score, after)
     fixed = Embodiment.load(tmp_path / "perturbed_refined.yaml")
     assert fixed.name == "so101_front_refined" or fixed.name.endswith("_refined")
     assert not np.allclose(fixed.T_cam_from_base, Embodiment.load(bad).T_cam_from_base)
+
+
+def _sim_iou(stdout):
+    return float(next(ln for ln in stdout.splitlines() if ln.startswith("simulator segmentation IoU")).split()[3])
+
+
+def test_check_reports_the_iou_with_the_simulators_masks_and_warns_when_low(rendered_dataset, tmp_path):
+    res = _cli(rendered_dataset, SO101_YAML, "--frames", "3", "--out", tmp_path / "out")
+    assert res.returncode == 0, res.stderr
+    true_iou = _sim_iou(res.stdout)
+    assert true_iou >= 0.93 and "WARNING: simulator segmentation" not in res.stderr, res.stdout + res.stderr
+    off = _cli(rendered_dataset, _perturbed_yaml(tmp_path, [0, 0, 0, 0.01, 0, 0]), "--frames", "3", "--out",
+               tmp_path / "out")  # 1 cm sideways
+    assert off.returncode == 0, off.stderr
+    assert _sim_iou(off.stdout) < min(0.9, true_iou - 0.05)
+    assert "WARNING: simulator segmentation IoU" in off.stderr and "perturbed.yaml" in off.stderr
+
+
+def test_robot_masks_round_trip_and_a_missing_frame_is_named(rendered_dataset, tmp_path):
+    from lerobot_temporalflow.data.calibration_check import load_samples, simulator_iou
+    from lerobot_temporalflow.data.embodiment import Embodiment
+    from lerobot_temporalflow.data.sim_masks import read_robot_masks, write_robot_masks
+
+    rng = np.random.default_rng(0)
+    masks = rng.random((3, 5, 13)) > 0.5  # a width that is not a multiple of 8
+    write_robot_masks(tmp_path, "cam", np.array([4, 9, 2]), masks)
+    back = read_robot_masks(tmp_path, "cam")
+    assert sorted(back) == [2, 4, 9] and all(np.array_equal(back[i], m) for i, m in zip([4, 9, 2], masks))
+    assert read_robot_masks(tmp_path, "other") is None
+    emb = Embodiment.load(SO101_YAML)
+    samples = load_samples(rendered_dataset, emb, frames=2)
+    stored = read_robot_masks(rendered_dataset, emb.camera_key)
+    write_robot_masks(tmp_path, emb.camera_key, np.array([0]), stored[0][None])
+    with pytest.raises(ValueError, match=f"lack frame {samples[0].index}"):
+        simulator_iou(tmp_path, emb, samples, [(None, None)] * len(samples))
 
 
 def test_check_refuses_an_unknown_episode_in_one_line(rendered_dataset, capsys):

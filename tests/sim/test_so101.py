@@ -24,7 +24,6 @@ from lerobot_temporalflow.sim.so101 import (  # noqa: E402
     front_camera_calibration,
 )
 
-ROBOT_VISUAL_GROUP = 2  # so101_new_calib.xml: class "visual" meshes; collision copies are group 3
 
 
 def _load(root: Path):
@@ -69,23 +68,8 @@ def test_sim_yaml_is_the_front_camera_of_the_env_model():
     assert emb.image_ops == () and list(emb.joints) == list(so101_env.JOINT_NAMES)
 
 
-def _mujoco_robot_mask(m: mujoco.MjModel, q_joints: np.ndarray, size: int) -> np.ndarray:
-    """MuJoCo's segmentation of the robot's visual geoms (no block, floor or marker) at the env's front camera."""
-    m.vis.quality.offsamples = 0  # MSAA blends segmentation colours at edges into ids of no geom
-    m.vis.global_.offwidth = m.vis.global_.offheight = size
-    d = mujoco.MjData(m)
-    for name, v in zip(so101_env.JOINT_NAMES, q_joints):
-        d.joint(name).qpos[0] = v
-    mujoco.mj_kinematics(m, d)
-    mujoco.mj_camlight(m, d)
-    opt = mujoco.MjvOption()
-    opt.geomgroup[:] = 0
-    opt.geomgroup[ROBOT_VISUAL_GROUP] = 1
-    with mujoco.Renderer(m, size, size) as r:
-        r.enable_segmentation_rendering()
-        r.update_scene(d, camera="front", scene_option=opt)
-        seg = r.render()
-    return (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)) & (seg[..., 0] >= 0)
+def _mujoco_robot_mask(m, q_joints: np.ndarray, size: int) -> np.ndarray:
+    return so101_env.robot_segmentation(m, q_joints, size)
 
 
 def _iou(a, b):
@@ -135,3 +119,27 @@ def test_stored_frames_are_unflipped_mujoco_renders(so101_recording):
         hits.append(_iou(mask, yellow))
         mirrored.append(_iou(mask[:, ::-1], yellow))
     assert min(hits) > 0.4 and max(mirrored) < min(hits), (hits, mirrored)
+
+
+def test_recorder_stores_the_simulators_robot_masks_for_the_check(so101_recording):
+    """meta/sim_robot_masks: one mask per frame, MuJoCo's segmentation (package meshes) at the recorded joints, in
+    the stored frame's orientation; lerobot-temporalflow-check reports the shipped calibration's IoU with them."""
+    import subprocess
+    import sys
+
+    from lerobot_temporalflow.data.sim_masks import read_robot_masks
+
+    root, _ = so101_recording
+    ds = _load(root)
+    masks = read_robot_masks(root, CAMERA_KEY)
+    assert sorted(masks) == list(range(ds.meta.total_frames))
+    full = so101_env.reference_scene_model()
+    for i in (0, ds.meta.total_frames // 2, ds.meta.total_frames - 1):
+        ref = _mujoco_robot_mask(full, ds[i]["labels.joint_pos"].numpy(), 128)
+        assert masks[i].shape == (128, 128) and np.array_equal(masks[i], ref)
+    res = subprocess.run([sys.executable, "-m", "lerobot_temporalflow.data.calibration_check", str(root),
+                          str(SIM_YAML), "--frames", "2", "--out", str(root.parent / "check")],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    line = next(ln for ln in res.stdout.splitlines() if ln.startswith("simulator segmentation IoU"))
+    assert float(line.split()[3]) >= 0.93, res.stdout
