@@ -23,7 +23,14 @@ from torch import Tensor, nn
 from .backbone import sized_pi05
 from .temporal import FlowDecoder, TemporalTokens, TokenGroup, build_attention_mask, build_cross_mask
 from .temporal.attention_layout import rule_matrix
-from .temporal.block_attention import KERNEL_NAME, BlockPlan, block_sparse_attention, joint_attention, plan_blocks
+from .temporal.block_attention import (
+    KERNEL_NAME,
+    BlockPlan,
+    block_sparse_attention,
+    joint_attention,
+    key_padding_mask,
+    plan_blocks,
+)
 from .temporal.block_attention import install as install_block_attention
 
 HISTORY_GROUP = {0: TokenGroup.HISTORY_15, 1: TokenGroup.HISTORY_8}  # index in history_offsets -> group
@@ -189,12 +196,32 @@ class TemporalFlowPytorch(PI05Pytorch):
         patch = self.paligemma_with_expert.paligemma.config.vision_config.patch_size
         return (image.shape[-1] // patch) * (image.shape[-2] // patch)
 
-    def sequence_layout(self, prefix_pad_masks: Tensor, prefix_groups: Tensor, suffix_len: int):
-        """Groups (T,), pad masks (B, T) and the (B, T, T) may-attend matrix of prefix + action suffix."""
+    @staticmethod
+    def sequence_groups(prefix_pad_masks: Tensor, prefix_groups: Tensor, suffix_len: int) -> tuple[Tensor, Tensor]:
+        """Groups (T,) and pad masks (B, T) of prefix + action suffix."""
         bsize = prefix_pad_masks.shape[0]
         groups = torch.cat([prefix_groups, prefix_groups.new_full((suffix_len,), int(TokenGroup.ACTION))])
         pad = torch.cat([prefix_pad_masks, prefix_pad_masks.new_ones(bsize, suffix_len)], dim=1)
+        return groups, pad
+
+    def sequence_layout(self, prefix_pad_masks: Tensor, prefix_groups: Tensor, suffix_len: int):
+        """Groups (T,), pad masks (B, T) and the (B, T, T) may-attend matrix of prefix + action suffix."""
+        groups, pad = self.sequence_groups(prefix_pad_masks, prefix_groups, suffix_len)
         return groups, pad, build_attention_mask(groups, pad, self.config.history_mode)
+
+    def attention_mask_4d(self, plan: BlockPlan | None, row_groups, row_pads, col_groups, col_pads) -> Tensor:
+        """The additive mask the VLM/expert attention receives for these rows over these columns.
+
+        With a plan its blocks apply the layout's group rules and only the key padding is left: (B, 1, 1, Tk)
+        (block_attention.key_padding_mask). Without one (``attention_kernel=dense``) the full layout mask
+        (B, 1, Tq, Tk), as pi05's ``prepare_attention_masks_4d`` builds it.
+        """
+        # knowledge insulation (a PaliGemmaWithExpertModel switch, off in pi05) splits the rows: eager, full mask
+        if plan is not None and not self.paligemma_with_expert.knowledge_insulation:
+            return key_padding_mask(col_pads)
+        return prepare_attention_masks_4d(
+            build_cross_mask(row_groups, row_pads, col_groups, col_pads, self.config.history_mode)
+        )
 
     # Training ------------------------------------------------------------------------------------------------
     def forward(self, images, img_masks, tokens, masks, actions, noise, time, history: History | None = None,
@@ -213,14 +240,13 @@ class TemporalFlowPytorch(PI05Pytorch):
         if self._backbone_dtype() == torch.bfloat16:
             suffix_embs, prefix_embs = suffix_embs.to(torch.bfloat16), prefix_embs.to(torch.bfloat16)
 
-        groups, pad_masks, allowed = self.sequence_layout(prefix_pad_masks, prefix_groups, suffix_embs.shape[1])
+        suffix_len = suffix_embs.shape[1]
+        groups, pad_masks = self.sequence_groups(prefix_pad_masks, prefix_groups, suffix_len)
         n_std = int(_is_std(prefix_groups).sum())
         n_temporal = prefix_groups.shape[0] - n_std
-        position_ids = self.position_ids(
-            prefix_pad_masks[:, :n_std], torch.arange(n_temporal), suffix_embs.shape[1]
-        )
-        mask_4d = prepare_attention_masks_4d(allowed)
+        position_ids = self.position_ids(prefix_pad_masks[:, :n_std], torch.arange(n_temporal), suffix_len)
         plan = self.attention_plan(groups, groups)
+        mask_4d = self.attention_mask_4d(plan, groups, pad_masks, groups, pad_masks)
 
         def forward_func(prefix_embs, suffix_embs, mask_4d, position_ids, adarms_cond):
             # The plan is set inside the checkpointed function so a gradient-checkpointing recompute uses it too.
@@ -271,12 +297,12 @@ class TemporalFlowPytorch(PI05Pytorch):
     def _prefix_pass(self, embs, row_groups, row_pads, col_groups, col_pads, position_ids, past_key_values=None):
         """The VLM over prefix rows (pi05's prefix/KV pass, modeling_pi05.py ``sample_actions``), optionally on top
         of cached columns. Returns (prefix_out (B, rows, D), past_key_values over all columns)."""
-        allowed = build_cross_mask(row_groups, row_pads, col_groups, col_pads, self.config.history_mode)
+        plan = self.attention_plan(row_groups, col_groups)
         # pi05 sets "eager" here (modeling_pi05.py sample_actions); the plan-aware kernel is eager without a plan.
         self.paligemma_with_expert.paligemma.model.language_model.config._attn_implementation = KERNEL_NAME  # noqa: SLF001
-        with block_sparse_attention(self.attention_plan(row_groups, col_groups)):
+        with block_sparse_attention(plan):
             (prefix_out, _), past_key_values = self.paligemma_with_expert.forward(
-                attention_mask=prepare_attention_masks_4d(allowed),
+                attention_mask=self.attention_mask_4d(plan, row_groups, row_pads, col_groups, col_pads),
                 position_ids=position_ids,
                 past_key_values=past_key_values,
                 inputs_embeds=[embs, None],
@@ -444,16 +470,15 @@ class TemporalFlowPytorch(PI05Pytorch):
         """One Euler step's velocity (PI05Pytorch.denoise_step) with the action rows of the shared layout."""
         suffix_embs, _, _, adarms_cond = self.embed_suffix(x_t, timestep)
         suffix_len = suffix_embs.shape[1]
-        groups, _, allowed = self.sequence_layout(prefix_pad_masks, prefix_groups, suffix_len)
-        action_rows = allowed[:, -suffix_len:, :]  # (B, S, P+S): actions never read V8/V15
+        groups, pads = self.sequence_groups(prefix_pad_masks, prefix_groups, suffix_len)
+        plan = self.attention_plan(groups[-suffix_len:], groups)  # action rows over the cached prefix + suffix keys
         # pi05's action positions: right after P_std's real tokens (= training's position_ids), in any column order
         prefix_offsets = torch.sum(prefix_pad_masks & _is_std(prefix_groups)[None], dim=-1)[:, None]
         position_ids = prefix_offsets + torch.arange(suffix_len, device=x_t.device)[None]
         self.paligemma_with_expert.gemma_expert.model.config._attn_implementation = KERNEL_NAME  # noqa: SLF001
-        # action rows over the cached prefix + suffix keys
-        with block_sparse_attention(self.attention_plan(groups[-suffix_len:], groups)):
+        with block_sparse_attention(plan):  # actions never read V8/V15 (the plan's columns, or the dense mask)
             outputs_embeds, _ = self.paligemma_with_expert.forward(
-                attention_mask=prepare_attention_masks_4d(action_rows),
+                attention_mask=self.attention_mask_4d(plan, groups[-suffix_len:], pads[:, -suffix_len:], groups, pads),
                 position_ids=position_ids,
                 past_key_values=clone_past_key_values(past_key_values),
                 inputs_embeds=[None, suffix_embs],

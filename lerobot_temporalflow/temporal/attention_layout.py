@@ -110,13 +110,14 @@ def build_cross_mask(
     row_groups (Tq,) or (B, Tq), row_pads (B, Tq); col_groups (Tk,) or (B, Tk), col_pads (B, Tk).
     Returns (B, Tq, Tk) bool.
     """
-    bsize = row_pads.shape[0]
-    if row_groups.dim() == 1:
-        row_groups = row_groups.unsqueeze(0).expand(bsize, -1)
-    if col_groups.dim() == 1:
-        col_groups = col_groups.unsqueeze(0).expand(bsize, -1)
     rule = rule_matrix(mode).to(row_groups.device)
-    allowed = rule[row_groups[:, :, None], col_groups[:, None, :]]  # (B, Tq, Tk)
+    if row_groups.dim() == 1 and col_groups.dim() == 1:  # one layout for the batch: index (Tq, Tk) once
+        allowed = rule[row_groups[:, None], col_groups[None, :]][None]  # (1, Tq, Tk)
+    else:
+        bsize = row_pads.shape[0]
+        row_groups = row_groups.expand(bsize, -1) if row_groups.dim() == 1 else row_groups
+        col_groups = col_groups.expand(bsize, -1) if col_groups.dim() == 1 else col_groups
+        allowed = rule[row_groups[:, :, None], col_groups[:, None, :]]  # (B, Tq, Tk)
     return allowed & col_pads[:, None, :] & row_pads[:, :, None]
 
 

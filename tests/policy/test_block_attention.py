@@ -6,7 +6,13 @@ from transformers.models.gemma import modeling_gemma
 
 from lerobot_temporalflow.temporal import TokenGroup, build_attention_mask
 from lerobot_temporalflow.temporal import block_attention
-from lerobot_temporalflow.temporal.block_attention import blockwise_attention, plan_blocks
+from lerobot_temporalflow.temporal.block_attention import (
+    blockwise_attention,
+    dispatch_attention,
+    joint_attention,
+    key_padding_mask,
+    plan_blocks,
+)
 from lerobot.policies.common.vla_utils import prepare_attention_masks_4d
 from tests.policy.tiny import make_policy_and_processors, training_batch
 
@@ -62,6 +68,42 @@ def test_blockwise_equals_dense_masked_eager_attention(mode):
     sparse_s, _ = blockwise_attention(_Attn(), q[:, :, suffix], k, v, mask[:, :, suffix], 0.25,
                                       plan_blocks(groups[suffix], groups, mode))
     torch.testing.assert_close(sparse_s, dense_s, rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("mode", ["queries", "q8_only", "q15_only", "multi_frame", "none"])
+def test_key_padding_mask_under_a_plan_equals_the_layout_mask(mode):
+    """What the policy passes with a plan: (B, 1, 1, T) key padding instead of the (B, 1, T, T) layout mask."""
+    groups = layout(mode)
+    t = len(groups)
+    pad = torch.ones(2, t, dtype=torch.bool)
+    pad[1, 7:10] = False
+    allowed = build_attention_mask(groups, pad, mode)
+    g = torch.Generator().manual_seed(1)
+    q, k, v = (torch.randn(2, h, t, 16, generator=g) for h in (8, 2, 2))
+    keys = key_padding_mask(pad)
+    assert keys.shape == (2, 1, 1, t)
+    dense, _ = modeling_gemma.eager_attention_forward(_Attn(), q, k, v, prepare_attention_masks_4d(allowed), 0.25)
+    plan = plan_blocks(groups, groups, mode)
+    sparse, _ = blockwise_attention(_Attn(), q, k, v, keys, 0.25, plan)
+    reads = allowed.any(-1)
+    assert not reads.all()  # the padded rows: read by nobody, they now read their block's real keys instead
+    torch.testing.assert_close(sparse[reads], dense[reads], rtol=0, atol=1e-6)
+    # the same through the two entry points the policy uses, with the plan active / bound
+    with block_attention.block_sparse_attention(plan):
+        via_dispatch, _ = dispatch_attention(_Attn(), q, k, v, keys, 0.25)
+    torch.testing.assert_close(via_dispatch, sparse, rtol=0, atol=0)
+    torch.testing.assert_close(joint_attention(_Attn(), q, k, v, keys, 0.25, "all", plan=plan), sparse, rtol=0, atol=0)
+
+
+def test_a_key_padding_mask_never_reaches_the_eager_kernel():
+    groups = layout("queries")
+    t = len(groups)
+    q, k, v = torch.randn(1, 8, t, 16), torch.randn(1, 2, t, 16), torch.randn(1, 2, t, 16)
+    keys = key_padding_mask(torch.ones(1, t, dtype=torch.bool))
+    with pytest.raises(RuntimeError, match="key_padding_mask is only valid where its plan"):
+        dispatch_attention(_Attn(), q, k, v, keys, 0.25)  # no active plan
+    with pytest.raises(RuntimeError, match="key_padding_mask is only valid where its plan"):
+        joint_attention(_Attn(), q, k, v, keys, 0.25, "vlm", plan=plan_blocks(groups, groups, "queries"))  # KI rows
 
 
 @pytest.mark.parametrize("mode", ["queries", "multi_frame"])
