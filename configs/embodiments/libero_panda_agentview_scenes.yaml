@@ -9,7 +9,7 @@ scenes:
   from_task: libero
   embodiments:
     LIBERO_Tabletop_Manipulation: libero_panda_agentview.yaml            # libero_spatial, libero_goal
-    LIBERO_Kitchen_Tabletop_Manipulation: libero_panda_agentview.yaml    # libero_10 / _90 kitchen scenes: same table, camera and base
+    LIBERO_Kitchen_Tabletop_Manipulation: libero_panda_agentview.yaml    # libero_10 / _90 kitchen scenes: same table, camera and base (measured in a running kitchen env: tests/sim/test_libero_kitchen_scene.py)
     LIBERO_Floor_Manipulation: libero_panda_agentview_floor.yaml          # libero_object
     LIBERO_Living_Room_Tabletop_Manipulation: libero_panda_agentview_living_room.yaml
     LIBERO_Study_Tabletop_Manipulation: libero_panda_agentview_study.yaml

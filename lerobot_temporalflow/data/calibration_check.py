@@ -37,7 +37,8 @@ import numpy as np  # noqa: E402
 # SO-101 and LIBERO; a 3 cm / 3 degree error already costs ~0.1-0.2; an unrelated pose scores < 0.3.
 ALIGNMENT_WARNING = 0.4
 # Simulated recordings carry the simulator's robot masks (data/sim_masks.py): the shipped sim calibrations reach
-# IoU >= 0.95 on the check plane (tests/sim), a 1 cm / 1 degree error on SO-101's 128 px frames already ~0.8.
+# IoU >= 0.93 on the check plane (tests/sim/test_so101.py); the SO-101 camera 1 cm sideways falls below 0.9
+# (tests/data/test_calibration_check.py).
 SIM_IOU_WARNING = 0.9
 SIGMA_PX = 1.5  # blur / edge tolerance at the check's plane resolution
 # Vertex-clustering cell for the check's renders: the score renders hundreds of silhouettes per --refine, and robot
