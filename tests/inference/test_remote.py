@@ -516,7 +516,10 @@ def remote_rollout_args(endpoint: str, inference_type: str) -> list[str]:
     return [f"--inference.type={inference_type}", f"--inference.endpoint={endpoint}",
             f"--inference.deployment={DEPLOYMENT}", f"--inference.semantics={SEMANTICS}",
             "--inference.startup_timeout_s=120", "--inference.action_timeout_s=60",
-            "--inference.max_observation_age_s=60", "--inference.handshake_timeout_s=20"]
+            "--inference.max_observation_age_s=60", "--inference.handshake_timeout_s=20",
+            # Slack for a loaded CI box (the tests check the protocol and the history, not latency): the first
+            # full-history replan on the server starved LeRobot's 0.5 s refill / 1 s grace with 3 jobs on 2 cores.
+            "--inference.refill_seconds=2.0", "--inference.action_starvation_grace_s=10"]
 
 
 @pytest.mark.slow
