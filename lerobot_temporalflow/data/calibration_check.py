@@ -189,13 +189,14 @@ class Scorer:
 
 
 # ------------------------------------------------------------------------------------------------- refine
-def perturb(T: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """T_cam_from_base after a camera-frame correction x = (rotation vector (3) rad, translation (3) m)."""
+def perturb(T: np.ndarray, x: np.ndarray, pivot: np.ndarray | None = None) -> np.ndarray:
+    """T_cam_from_base after a camera-frame correction x = (rotation vector (3) rad, translation (3) m): camera-frame
+    points p -> R (p - pivot) + pivot + t, the rotation about ``pivot`` (camera frame; default the camera centre)."""
     from scipy.spatial.transform import Rotation
 
     D = np.eye(4)
     D[:3, :3] = Rotation.from_rotvec(x[:3]).as_matrix()
-    D[:3, 3] = x[3:6]
+    D[:3, 3] = x[3:6] if pivot is None else pivot - D[:3, :3] @ pivot + x[3:6]
     return D @ T
 
 
@@ -226,7 +227,6 @@ def refine(scorer: Scorer, T0: np.ndarray, K0: np.ndarray, fit_intrinsics: bool 
     robot, a rotation and a shift change the picture independently.
     """
     from scipy.optimize import minimize
-    from scipy.spatial.transform import Rotation
 
     n = 8 if fit_intrinsics else 6
     scale = np.r_[np.full(3, np.radians(1.0)), np.full(3, 0.01), np.full(2, 0.01)][:n]  # 1 deg, 1 cm, 1 %
@@ -234,14 +234,11 @@ def refine(scorer: Scorer, T0: np.ndarray, K0: np.ndarray, fit_intrinsics: bool 
 
     def unpack(z):
         x = z * scale
-        D = np.eye(4)  # camera-frame correction p -> R (p - pivot) + pivot + t
-        D[:3, :3] = Rotation.from_rotvec(x[:3]).as_matrix()
-        D[:3, 3] = pivot - D[:3, :3] @ pivot + x[3:6]
         K = K0.copy()
         if fit_intrinsics:
             K[0, 0] *= 1 + x[6]
             K[1, 1] *= 1 + x[7]
-        return D @ T0, K
+        return perturb(T0, x, pivot), K
 
     def loss(z):
         T, K = unpack(z)
@@ -382,12 +379,12 @@ class CheckResult:
         return self.score >= ALIGNMENT_WARNING and (self.sim_iou is None or self.sim_iou >= SIM_IOU_WARNING)
 
 
-def simulator_iou(root, emb, samples: list[Sample], silhouettes) -> float | None:
-    """Mean IoU over the samples of the rendered silhouette at t with the simulator's own robot segmentation of that
-    frame (data/sim_masks.py), both on the check plane; None when the dataset carries no simulator masks."""
+def simulator_masks(root, emb, samples: list[Sample], size: int) -> list[np.ndarray] | None:
+    """The simulator's own robot segmentation (data/sim_masks.py) of each sample's frame t, mapped onto the
+    (size, size) check plane as the images are; None when the dataset carries no simulator masks."""
     import torch
 
-    from lerobot_temporalflow.data.sim_masks import iou, read_robot_masks
+    from lerobot_temporalflow.data.sim_masks import read_robot_masks
     from lerobot_temporalflow.flow.policy_plane import ImageTransform, transform_image
 
     masks = read_robot_masks(root, emb.camera_key)
@@ -397,11 +394,17 @@ def simulator_iou(root, emb, samples: list[Sample], silhouettes) -> float | None
     if missing:
         raise ValueError(f"{root}: the simulator's robot masks for {emb.camera_key!r} lack frame {missing[0]}")
     out = []
-    for s, (sil, _) in zip(samples, silhouettes, strict=True):
+    for s in samples:
         m = torch.from_numpy(masks[s.index].astype(np.float32))[None, None].expand(1, 3, -1, -1)  # (1, 3, H, W)
-        plane = transform_image(m, ImageTransform((), size=sil.shape[0]))[0, 0].numpy() > 0.5  # as the images
-        out.append(iou(sil, plane))
-    return float(np.mean(out))
+        out.append(transform_image(m, ImageTransform((), size=size))[0, 0].numpy() > 0.5)  # (S, S) bool
+    return out
+
+
+def simulator_iou(plane_masks: list[np.ndarray], silhouettes) -> float:
+    """Mean IoU over the samples of the rendered silhouette at t with the simulator's mask of that frame."""
+    from lerobot_temporalflow.data.sim_masks import iou
+
+    return float(np.mean([iou(sil, m) for m, (sil, _) in zip(plane_masks, silhouettes, strict=True)]))
 
 
 def check(dataset, embodiment_yaml, *, episodes=None, frames: int = 4, gap: int = 8, out=None, video: bool = False,
@@ -418,17 +421,18 @@ def check(dataset, embodiment_yaml, *, episodes=None, frames: int = 4, gap: int 
     score = scorer.score(cam)
     out = Path(out) if out else root / "temporal_flow_check"
     sils = scorer.silhouettes(cam)
+    sim_masks = simulator_masks(root, emb, samples, scorer.size)  # read and mapped once, for the file and --refine
     tiles = [overlay(s, a) for s, (a, _) in zip(samples, sils)]
     labels = [f"ep {s.episode} idx {s.index}" for s in samples]
     res = CheckResult(score, float(np.nanmean(motion)) if np.isfinite(motion).any() else float("nan"),
                       float(edges.mean()), len(samples), out / f"check_{emb.path.stem}.png",
-                      sim_iou=simulator_iou(root, emb, samples, sils))
+                      sim_iou=None if sim_masks is None else simulator_iou(sim_masks, sils))
     if do_refine:
         T, K, after = refine(scorer, emb.T_cam_from_base, emb.K, fit_intrinsics)
         res.refined_yaml = write_refined_yaml(emb, T, K if fit_intrinsics else None, score, after)
         res.refined_score = after
         sils = scorer.silhouettes(camera_with(emb, T, K))
-        res.refined_sim_iou = simulator_iou(root, emb, samples, sils)
+        res.refined_sim_iou = None if sim_masks is None else simulator_iou(sim_masks, sils)
         tiles += [overlay(s, a) for s, (a, _) in zip(samples, sils)]
         labels += [f"refined ep {s.episode} idx {s.index}" for s in samples]
     write_png(res.picture, picture_grid(tiles, labels))

@@ -36,8 +36,8 @@ from lerobot_temporalflow.sim.so101_env import (
     JOINT_NAMES,
     TASK,
     make_goal_env_class,
+    RobotSegmenter,
     reference_scene_model,
-    robot_segmentation,
 )
 
 REPO = Path(__file__).resolve().parents[2]
@@ -205,6 +205,8 @@ def record_so101_dataset(
     with atomic_directory(root, overwrite) as tmp:
         env = make_goal_env_class()(observation_height=image_size, observation_width=image_size)
         controller = PickPlaceController(ACTION_SCALE)
+        # the simulator's robot masks of every kept frame, for lerobot-temporalflow-check
+        segment = RobotSegmenter(reference_scene_model(), image_size)
         t0 = time.perf_counter()
         try:
             ds = LeRobotDataset.create(repo_id=repo_id or f"local/{root.name}", fps=FPS, root=tmp, robot_type="so101",
@@ -212,7 +214,6 @@ def record_so101_dataset(
                                        video_backend=choose_video_backend())
             bar = tqdm(total=num_episodes, unit="ep", desc=f"so101 demos {root.name}", disable=not progress)
             lengths = []
-            reference = reference_scene_model()  # the simulator's robot masks, for lerobot-temporalflow-check
             masks = []
             for s in seeds:
                 if report.num_episodes == num_episodes:
@@ -226,7 +227,7 @@ def record_so101_dataset(
                     continue
                 for f in frames:
                     ds.add_frame({**f, "task": TASK})
-                    masks.append(robot_segmentation(reference, f["labels.joint_pos"], image_size))
+                    masks.append(segment(f["labels.joint_pos"]))
                 ds.save_episode()
                 report.episode_seeds.append(int(s))
                 lengths.append(len(frames))
@@ -245,6 +246,7 @@ def record_so101_dataset(
             report.seconds = time.perf_counter() - t0
             calib = front_camera_calibration(env.model, image_size, image_size)
         finally:
+            segment.close()
             env.close()
         meta = {
             "report": asdict(report),

@@ -100,32 +100,56 @@ def render_twin_model(scene_xml: Path | None = None, cell: float = RENDER_MESH_C
 ROBOT_VISUAL_GROUP = 2  # so101_new_calib.xml: class "visual" meshes; collision copies are group 3
 
 
-def robot_segmentation(m, q_joints: np.ndarray, height: int, width: int | None = None) -> np.ndarray:
-    """(H, W) bool: MuJoCo's segmentation of the robot's visual geoms (no block, floor or marker) at the env's front
-    camera with the arm at ``q_joints`` (JOINT_NAMES order), rows top-down as the env's frames are stored.
+class RobotSegmenter:
+    """MuJoCo's segmentation of the robot's visual geoms (no block, floor or marker) at the env's front camera:
+    ``segmenter(q_joints)`` -> (H, W) bool with the arm at ``q_joints`` (JOINT_NAMES order), rows top-down as the
+    env's frames are stored.
 
-    ``m``: the pick scene (the package's own meshes for the simulator's reference, or ``render_twin_model()``). Its
-    MSAA is turned off (it blends segmentation colours at edges into ids of no geom) and its offscreen buffer sized.
+    ``m``: the pick scene (the package's own meshes for the simulator's reference, ``reference_scene_model()``, or
+    ``render_twin_model()``). Its MSAA is turned off (it blends segmentation colours at edges into ids of no geom)
+    and its offscreen buffer sized. One renderer serves every call: creating one (an EGL context) costs ~1 s here
+    against ~20 ms per segmentation, and a recorder segments every frame.
     """
-    import mujoco
 
-    width = width or height
-    m.vis.quality.offsamples = 0
-    m.vis.global_.offwidth = max(m.vis.global_.offwidth, width)
-    m.vis.global_.offheight = max(m.vis.global_.offheight, height)
-    d = mujoco.MjData(m)
-    for name, v in zip(JOINT_NAMES, q_joints, strict=True):
-        d.joint(name).qpos[0] = v
-    mujoco.mj_kinematics(m, d)
-    mujoco.mj_camlight(m, d)
-    opt = mujoco.MjvOption()
-    opt.geomgroup[:] = 0
-    opt.geomgroup[ROBOT_VISUAL_GROUP] = 1
-    with mujoco.Renderer(m, height, width) as r:
-        r.enable_segmentation_rendering()
-        r.update_scene(d, camera="front", scene_option=opt)
-        seg = r.render()  # (H, W, 2): object id, object type
-    return (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)) & (seg[..., 0] >= 0)
+    def __init__(self, m, height: int, width: int | None = None):
+        import mujoco
+
+        width = width or height
+        m.vis.quality.offsamples = 0
+        m.vis.global_.offwidth = max(m.vis.global_.offwidth, width)
+        m.vis.global_.offheight = max(m.vis.global_.offheight, height)
+        self._m, self._d = m, mujoco.MjData(m)
+        self._opt = mujoco.MjvOption()
+        self._opt.geomgroup[:] = 0
+        self._opt.geomgroup[ROBOT_VISUAL_GROUP] = 1
+        self._renderer = mujoco.Renderer(m, height, width)
+        self._renderer.enable_segmentation_rendering()
+
+    def __call__(self, q_joints: np.ndarray) -> np.ndarray:
+        import mujoco
+
+        for name, v in zip(JOINT_NAMES, q_joints, strict=True):
+            self._d.joint(name).qpos[0] = v
+        mujoco.mj_kinematics(self._m, self._d)
+        mujoco.mj_camlight(self._m, self._d)
+        self._renderer.update_scene(self._d, camera="front", scene_option=self._opt)
+        seg = self._renderer.render()  # (H, W, 2): object id, object type
+        return (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)) & (seg[..., 0] >= 0)
+
+    def close(self) -> None:
+        self._renderer.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def robot_segmentation(m, q_joints: np.ndarray, height: int, width: int | None = None) -> np.ndarray:
+    """One RobotSegmenter call (see there), for a single frame."""
+    with RobotSegmenter(m, height, width) as segment:
+        return segment(q_joints)
 
 
 def reference_scene_model():

@@ -137,7 +137,7 @@ def test_check_reports_the_iou_with_the_simulators_masks_and_warns_when_low(rend
 
 
 def test_robot_masks_round_trip_and_a_missing_frame_is_named(rendered_dataset, tmp_path):
-    from lerobot_temporalflow.data.calibration_check import load_samples, simulator_iou
+    from lerobot_temporalflow.data.calibration_check import load_samples, plane_size, simulator_masks
     from lerobot_temporalflow.data.embodiment import Embodiment
     from lerobot_temporalflow.data.sim_masks import read_robot_masks, write_robot_masks
 
@@ -152,7 +152,7 @@ def test_robot_masks_round_trip_and_a_missing_frame_is_named(rendered_dataset, t
     stored = read_robot_masks(rendered_dataset, emb.camera_key)
     write_robot_masks(tmp_path, emb.camera_key, np.array([0]), stored[0][None])
     with pytest.raises(ValueError, match=f"lack frame {samples[0].index}"):
-        simulator_iou(tmp_path, emb, samples, [(None, None)] * len(samples))
+        simulator_masks(tmp_path, emb, samples, plane_size(emb))
 
 
 def test_check_refuses_an_unknown_episode_in_one_line(rendered_dataset, capsys):
