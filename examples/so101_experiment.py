@@ -19,7 +19,8 @@ import shutil
 import time
 from pathlib import Path
 
-from lerobot_temporalflow.sim.so101 import label_so101_dataset, record_so101_dataset
+from lerobot_temporalflow.sim.so101 import (RECORDING_META, label_so101_dataset, record_so101_dataset,
+                                            recorded_spawn_jitter)
 from lerobot_temporalflow.sim.so101_env import FPS
 from lerobot_temporalflow.sim.so101_runs import evaluate, offline_action_loss, train
 from lerobot_temporalflow.video_backend import announce_video_backend
@@ -51,6 +52,9 @@ def main(argv=None):
     p.add_argument("--eval-seed", type=int, default=100_000)
     p.add_argument("--models", nargs="*", default=list(MODELS), choices=list(MODELS))
     p.add_argument("--reuse-data", action="store_true", help="keep recorded/labelled datasets from a previous run")
+    p.add_argument("--spawn-jitter", type=float, default=None,
+                   help="scene difficulty: block and goal within this many metres of the fixed scene (0: fixed) for "
+                        "the demos and lerobot-eval; default: anywhere in the package's sampling box")
     a = p.parse_args(argv)
     out = a.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -61,9 +65,13 @@ def main(argv=None):
     rec = {}
     for root, n, seed in ((train_root, a.train_episodes, a.seed), (held_root, a.heldout_episodes, a.seed + 1)):
         if a.reuse_data and (root / "temporal_flow" / "manifest.json").is_file():
+            if recorded_spawn_jitter(root) != a.spawn_jitter:  # demos and eval must share the scene distribution
+                raise SystemExit(f"--reuse-data: {root} was recorded with spawn_jitter={recorded_spawn_jitter(root)} "
+                                 f"({RECORDING_META}), but this run evaluates --spawn-jitter {a.spawn_jitter}")
             continue
         t = time.perf_counter()
-        r = record_so101_dataset(root, n, seed, overwrite=True)  # different seeds: held-out scenes are new
+        r = record_so101_dataset(root, n, seed, overwrite=True,  # different seeds: held-out scenes are new
+                                 spawn_jitter=a.spawn_jitter)
         label_so101_dataset(root, num_workers=2)
         rec[root.name] = {"report": str(r), "seconds": time.perf_counter() - t, "success_rate": r.success_rate}
         print(r)
@@ -77,7 +85,7 @@ def main(argv=None):
                    seed=a.seed, lr=a.lr, extra=["--policy.scheduler_decay_lr=1e-5"])
         loss = offline_action_loss(tr["checkpoint"], held_root, seed=a.seed)
         ev = evaluate(tr["checkpoint"], out / "eval" / run_name(mode, memory), n_episodes=a.eval_episodes,
-                      seed=a.eval_seed, episode_length=a.episode_length)
+                      seed=a.eval_seed, episode_length=a.episode_length, spawn_jitter=a.spawn_jitter)
         last = tr["losses"][-1] if tr["losses"] else {}
         rows.append({"model": name, "history_mode": mode, "memory": memory, **ev, "heldout_action_loss": loss,
                      "train_loss_last": last.get("loss"), "train_s": tr["train_s"], "checkpoint": tr["checkpoint"]})
@@ -93,8 +101,8 @@ def main(argv=None):
         "# SO-101 pick-and-place: does history help?", "",
         f"Tiny presets, {n_train} scripted training demos + {n_held} held out, {a.steps} steps x batch "
         f"{a.batch_size}, lr {a.lr}, seed {a.seed}; lerobot-eval --env.type=so101_pickplace, {a.eval_episodes} "
-        f"episodes (seeds from {a.eval_seed}), {a.episode_length}-step limit. Total wall "
-        f"{(time.perf_counter() - t_start) / 60:.1f} min.", "",
+        f"episodes (seeds from {a.eval_seed}), {a.episode_length}-step limit, spawn_jitter {a.spawn_jitter}. "
+        f"Total wall {(time.perf_counter() - t_start) / 60:.1f} min.", "",
         "| model | success | 95 % Wilson | held-out action loss | last train loss | train s |",
         "|---|---|---|---|---|---|",
     ]

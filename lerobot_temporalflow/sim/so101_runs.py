@@ -67,13 +67,15 @@ def train(dataset_root: Path, out_dir: Path, *, history_mode: str = "queries", s
 
 
 def evaluate(checkpoint: Path, out_dir: Path, *, n_episodes: int = 50, seed: int = 100_000, episode_length: int = 100,
-             batch_size: int = 1, log: Path | None = None) -> dict:
-    """`lerobot-eval --env.type=so101_pickplace`; success rate with its 95 % Wilson interval."""
+             batch_size: int = 1, log: Path | None = None, spawn_jitter: float | None = None) -> dict:
+    """`lerobot-eval --env.type=so101_pickplace`; success rate with its 95 % Wilson interval. ``spawn_jitter``:
+    `--env.spawn_jitter`, the scene distribution (None: the package's random scene)."""
     out_dir = Path(out_dir).resolve()
     args = [
         f"--policy.path={Path(checkpoint).resolve()}", "--policy.device=cpu", f"--env.type={ENV_TYPE}",
         f"--env.episode_length={episode_length}", f"--eval.n_episodes={n_episodes}", f"--eval.batch_size={batch_size}",
         "--eval.use_async_envs=false", f"--seed={seed}", f"--output_dir={out_dir}",
+        *([f"--env.spawn_jitter={spawn_jitter}"] if spawn_jitter is not None else []),
     ]
     cmd = [str(VENV_BIN / "lerobot-eval"), *args] if _plugin_registers_env() else [sys.executable, "-c", _EVAL_SHIM,
                                                                                      *args]
