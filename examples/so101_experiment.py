@@ -65,8 +65,9 @@ def main(argv=None):
     rec = {}
     for root, n, seed in ((train_root, a.train_episodes, a.seed), (held_root, a.heldout_episodes, a.seed + 1)):
         if a.reuse_data and (root / "temporal_flow" / "manifest.json").is_file():
-            if recorded_spawn_jitter(root) != a.spawn_jitter:  # demos and eval must share the scene distribution
-                raise SystemExit(f"--reuse-data: {root} was recorded with spawn_jitter={recorded_spawn_jitter(root)} "
+            recorded = recorded_spawn_jitter(root)
+            if recorded != a.spawn_jitter:  # demos and eval must share the scene distribution
+                raise SystemExit(f"--reuse-data: {root} was recorded with spawn_jitter={recorded} "
                                  f"({RECORDING_META}), but this run evaluates --spawn-jitter {a.spawn_jitter}")
             continue
         t = time.perf_counter()

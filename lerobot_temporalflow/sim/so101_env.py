@@ -212,9 +212,9 @@ def make_goal_env_class():
 
         def reset(self, seed=None, **kwargs):
             obs, info = super().reset(seed=seed, **kwargs)
+            # the parent sets _goal_pos before rendering, so obs already shows this episode's goal disc
             if self.spawn_jitter is not None:
                 obs = self._place_near_fixed_scene(self.spawn_jitter)
-            # the parent sets _goal_pos before rendering, so obs already shows this episode's goal disc
             info["is_success"] = False
             return obs, info
 
