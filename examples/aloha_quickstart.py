@@ -31,7 +31,7 @@ for _k, _v in {"HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "WANDB_MODE": 
     os.environ.setdefault(_k, _v)
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
-from lerobot_temporalflow.sim.cli_runs import parse_train_losses, run_logged  # noqa: E402
+from lerobot_temporalflow.sim.cli_runs import parse_train_losses, run_logged, tiny_train_argv  # noqa: E402
 
 VENV_BIN = Path(sys.executable).parent
 ARMS = {"left arm": ("vx300s_left",), "right arm": ("vx300s_right",)}
@@ -77,17 +77,12 @@ def main(argv=None) -> dict:
     run_dir = out / "train"
     shutil.rmtree(run_dir, ignore_errors=True)
     train_log = out / "train.log"
-    times["train"] = run([
-        str(VENV_BIN / "lerobot-train"), "--policy.type=temporalflow", "--policy.model_size=tiny",
-        f"--dataset.repo_id=local/{ds_root.name}", f"--dataset.root={ds_root}", "--policy.device=cpu",
-        f"--policy.history_camera={aloha.CAMERA_KEY}", "--policy.push_to_hub=false", "--policy.chunk_size=16",
-        "--policy.n_action_steps=16", "--policy.tokenizer_max_length=64", f"--steps={a.steps}",
-        f"--batch_size={a.batch_size}", "--num_workers=0", f"--save_freq={a.steps}",
-        f"--log_freq={max(1, a.steps // 10)}", "--env_eval_freq=0", "--trackio.enable=false",
-        f"--output_dir={run_dir}", f"--job_name={run_dir.name}", f"--policy.optimizer_lr={a.lr}",
+    times["train"] = run(tiny_train_argv(ds_root, run_dir, steps=a.steps, batch_size=a.batch_size, extra=[
+        f"--policy.history_camera={aloha.CAMERA_KEY}", f"--log_freq={max(1, a.steps // 10)}",
+        f"--policy.optimizer_lr={a.lr}",
         f"--policy.scheduler_warmup_steps={max(1, a.steps // 10)}", f"--policy.scheduler_decay_steps={a.steps}",
         f"--policy.scheduler_decay_lr={a.lr / 10}", f"--dataset.video_backend={choose_video_backend()}",
-    ], train_log)
+    ]), train_log)
     ckpt = run_dir / "checkpoints" / "last" / "pretrained_model"
 
     eval_dir = out / "eval"

@@ -9,7 +9,9 @@ Two hooks on ``lerobot.datasets.factory`` (both called through that module's glo
   single-frame. The history camera is named in the policy's feature names, i.e. after ``--rename_map``.
   ``history_mode=mem`` (pi05 + MEM) keeps LeRobot's own rule: the memory indices on every camera.
 - ``make_dataset``: geometric image augmentation moves pixels but not the flow labels computed on the un-augmented
-  policy plane, so it is refused before any data is read (photometric jitter is fine).
+  policy plane, so it is refused before any data is read (photometric jitter is fine). Once the dataset is open,
+  every one of its tasks, with pi0.5's longest state string, must fit ``tokenizer_max_length``
+  (``tokenization.check_prompt_budget``): LeRobot's tokenizer would cut the state out of the prompt silently.
 
 Other configs pass through untouched. Installed once, when the plugin is imported.
 """
@@ -94,6 +96,21 @@ def check_image_transforms(cfg) -> None:
         )
 
 
+def check_dataset_prompts(policy_cfg, ds_meta, rename_map: dict[str, str] | None = None) -> None:
+    """Every task of the dataset, with its longest discretised state, fits the policy's prompt budget."""
+    from lerobot.utils.constants import OBS_STATE
+
+    from .tokenization import check_prompt_budget
+
+    rename_map = rename_map or {}
+    state_keys = [k for k in ds_meta.features if rename_map.get(k, k) == OBS_STATE]
+    tasks = list(ds_meta.tasks.index) if ds_meta.tasks is not None else []
+    if not state_keys or not tasks:
+        return  # pi0.5's state step refuses a dataset without state at the first batch
+    state_dim = int(ds_meta.features[state_keys[0]]["shape"][0])
+    check_prompt_budget(policy_cfg, tasks, state_dim, f"dataset {ds_meta.repo_id} ({ds_meta.root})")
+
+
 def install() -> None:
     if getattr(dataset_factory, "_temporalflow_hooks", False):
         return
@@ -108,9 +125,12 @@ def install() -> None:
 
     @functools.wraps(original_make_dataset)
     def make_dataset(cfg):
-        if _is_temporalflow(getattr(cfg, "policy", None)):
-            check_image_transforms(cfg)
-        return original_make_dataset(cfg)
+        if not _is_temporalflow(getattr(cfg, "policy", None)):
+            return original_make_dataset(cfg)
+        check_image_transforms(cfg)
+        dataset = original_make_dataset(cfg)
+        check_dataset_prompts(cfg.policy, dataset.meta, cfg.rename_map)
+        return dataset
 
     dataset_factory.resolve_delta_timestamps = resolve_delta_timestamps
     dataset_factory.make_dataset = make_dataset

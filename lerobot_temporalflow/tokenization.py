@@ -1,19 +1,36 @@
-"""Tokenizers for the temporalflow processor.
+"""Tokenizers for the temporalflow processor, and the prompt-budget guard.
 
 The full-size model uses PaliGemma's tokenizer (gated on the hub, exactly as pi05). The small/tiny presets use a
 character-level tokenizer built in code, so tests, CI and the quickstart need no download and the vocabulary fits
 the tiny embedding table (1024 rows). Its vocabulary is fixed (printable ASCII + newline), so token ids are stable
 across machines and versions: a checkpoint trained with it decodes the same prompts anywhere.
+
+pi0.5 writes the discretised state into the prompt after the task (``Pi05PrepareStateTokenizerProcessorStep``:
+``Task: <task>, State: <bins>;\nAction: ``), and LeRobot's ``TokenizerProcessorStep`` cuts the prompt at
+``tokenizer_max_length`` without a word. A budget that holds the task but not the state trains a policy that never
+sees its proprioception. Two checks keep that from happening silently:
+
+- ``check_prompt_budget``: once, before training reads a batch, every task of the dataset with the longest state
+  string pi0.5 can write (every dimension in a 3-digit bin) must fit;
+- ``TemporalFlowTokenizerStep``: any prompt that the tokenizer actually cut is an error, in training and inference
+  (an env's task is only known at its first step). A prompt that fits costs one sum over the attention mask.
 """
 
 from __future__ import annotations
 
 import functools
+import math
 import string
 from dataclasses import dataclass
 from typing import Any
 
+import re
+
+import torch
+from lerobot.lerobot_types import TransitionKey
+from lerobot.policies.pi05.processor_pi05 import Pi05PrepareStateTokenizerProcessorStep
 from lerobot.processor import ProcessorStepRegistry, TokenizerProcessorStep
+from lerobot.utils.constants import OBS_STATE
 
 from .configuration_temporalflow import CHAR_TOKENIZER
 
@@ -46,8 +63,80 @@ class TemporalFlowTokenizerStep(TokenizerProcessorStep):
             return
         super().__post_init__()
 
+    def _tokenize_text(self, text: str | list[str]) -> dict[str, torch.Tensor]:
+        tokens = super()._tokenize_text(text)
+        # Only a row whose every position is a real token can have been cut (the step pads to max_length).
+        full = tokens["attention_mask"].sum(-1) >= self.max_length
+        if self.truncation and bool(full.any()):
+            texts = [text] if isinstance(text, str) else list(text)
+            for i in full.nonzero().flatten().tolist():
+                needed = prompt_length(self.input_tokenizer, texts[i])
+                if needed > self.max_length:
+                    raise PromptTooLongError(_too_long_message(texts[i], needed, self.max_length))
+        return tokens
+
     def get_config(self) -> dict[str, Any]:
         config = super().get_config()
         if self.tokenizer is None and self.tokenizer_name is not None:
             config["tokenizer_name"] = self.tokenizer_name
         return config
+
+
+class PromptTooLongError(ValueError):
+    """A prompt (task + pi0.5's discretised state) longer than ``tokenizer_max_length``."""
+
+
+def prompt_length(tokenizer, prompt: str) -> int:
+    """Tokens of ``prompt`` untruncated, special tokens included, as TokenizerProcessorStep counts them."""
+    return len(tokenizer(prompt, truncation=False)["input_ids"])
+
+
+def _too_long_message(prompt: str, needed: int, max_length: int) -> str:
+    task = re.match(r"Task: (.*?)(?:, State: |;\n)", prompt, re.S)
+    return (
+        f"prompt of task {task.group(1) if task else prompt!r} is {needed} tokens but tokenizer_max_length="
+        f"{max_length}: LeRobot's tokenizer would cut its last {needed - max_length} tokens (pi0.5 writes the state "
+        f"after the task), so the policy would not see them. Set --policy.tokenizer_max_length={needed} or more "
+        f"(prompt: {prompt!r})"
+    )
+
+
+def worst_case_prompt(task: str, state_dim: int) -> str:
+    """pi0.5's prompt for ``task`` with the longest state string it can write: every dimension in a 3-digit bin.
+
+    Built by pi0.5's own step (Pi05PrepareStateTokenizerProcessorStep), so the format cannot drift from LeRobot's."""
+    state = torch.full((1, state_dim), 0.999)  # normalized state in [-1, 1]: bin 255 of 256
+    transition = {TransitionKey.OBSERVATION: {OBS_STATE: state}, TransitionKey.COMPLEMENTARY_DATA: {"task": [task]}}
+    out = Pi05PrepareStateTokenizerProcessorStep()(transition)
+    return out[TransitionKey.COMPLEMENTARY_DATA]["task"][0]
+
+
+def tokenizer_for(tokenizer_name: str):
+    """The tokenizer a TemporalFlowTokenizerStep with this name uses."""
+    return TemporalFlowTokenizerStep(tokenizer_name=tokenizer_name).input_tokenizer
+
+
+def required_prompt_length(tasks: list[str], state_dim: int, tokenizer_name: str = CHAR_TOKENIZER) -> int:
+    """The smallest tokenizer_max_length that holds every task with any state (see worst_case_prompt)."""
+    tokenizer = tokenizer_for(tokenizer_name)
+    return max(prompt_length(tokenizer, worst_case_prompt(t, state_dim)) for t in tasks)
+
+
+def prompt_budget(tasks: list[str], state_dim: int, tokenizer_name: str = CHAR_TOKENIZER, multiple: int = 8) -> int:
+    """required_prompt_length rounded up to a multiple of ``multiple`` (the tiny presets' budget)."""
+    return multiple * math.ceil(required_prompt_length(tasks, state_dim, tokenizer_name) / multiple)
+
+
+def check_prompt_budget(config, tasks: list[str], state_dim: int, source: str) -> None:
+    """Every task of ``source`` with its longest state fits ``config.tokenizer_max_length``, or one clear error."""
+    tokenizer = tokenizer_for(config.tokenizer_name)
+    lengths = {t: prompt_length(tokenizer, worst_case_prompt(t, state_dim)) for t in tasks}
+    too_long = {t: n for t, n in lengths.items() if n > config.tokenizer_max_length}
+    if too_long:
+        task, needed = max(too_long.items(), key=lambda kv: kv[1])
+        raise PromptTooLongError(
+            f"{source}: task {task!r} with a {state_dim}-dim state needs up to {needed} prompt tokens but "
+            f"tokenizer_max_length={config.tokenizer_max_length} ({len(too_long)} of {len(lengths)} tasks do not fit): "
+            f"LeRobot's tokenizer would cut the state out of the prompt silently. Set "
+            f"--policy.tokenizer_max_length={max(too_long.values())} or more"
+        )

@@ -1,5 +1,6 @@
-"""Running LeRobot's CLIs (`lerobot-train`, `lerobot-eval`) from the simulator experiments: the subprocess
-environment, a logged run, lerobot-train's loss lines, and the success interval the reports print."""
+"""Running LeRobot's CLIs (`lerobot-train`, `lerobot-eval`) from the simulator experiments: the tiny preset's
+`lerobot-train` argv, the subprocess environment, a logged run, lerobot-train's loss lines, and the success interval
+the reports print."""
 
 from __future__ import annotations
 
@@ -7,8 +8,43 @@ import math
 import os
 import re
 import subprocess
+import sys
 import time
 from pathlib import Path
+
+VENV_BIN = Path(sys.executable).parent
+
+
+def dataset_prompt_budget(dataset_root: Path) -> int:
+    """The tiny preset's tokenizer_max_length for a local dataset: its longest task with pi0.5's longest state
+    string, in the char tokenizer, rounded up to a multiple of 8 (tokenization.prompt_budget)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    from lerobot_temporalflow.tokenization import prompt_budget
+
+    dataset_root = Path(dataset_root).resolve()
+    meta = LeRobotDatasetMetadata(f"local/{dataset_root.name}", root=dataset_root)
+    return prompt_budget(list(meta.tasks.index), int(meta.features["observation.state"]["shape"][0]))
+
+
+def tiny_train_argv(dataset_root: Path, out_dir: Path, *, steps: int, batch_size: int = 8, seed: int = 0,
+                    extra: list[str] = ()) -> list[str]:
+    """`lerobot-train` of the tiny temporalflow preset on a local dataset, CPU, 16-step chunks, one checkpoint at the
+    end. The prompt budget holds the dataset's every task and state (dataset_prompt_budget): the state is part of
+    pi0.5's prompt, and a shorter budget would cut it silently. ``extra`` flags come last and win."""
+    from lerobot_temporalflow.video_backend import choose_video_backend
+
+    dataset_root, out_dir = Path(dataset_root).resolve(), Path(out_dir).resolve()
+    return [
+        str(VENV_BIN / "lerobot-train"), "--policy.type=temporalflow", "--policy.model_size=tiny",
+        f"--dataset.repo_id=local/{dataset_root.name}", f"--dataset.root={dataset_root}", "--policy.device=cpu",
+        "--policy.push_to_hub=false", "--policy.chunk_size=16", "--policy.n_action_steps=16",
+        f"--policy.tokenizer_max_length={dataset_prompt_budget(dataset_root)}", f"--steps={steps}",
+        f"--batch_size={batch_size}", "--num_workers=0", f"--save_freq={steps}",
+        f"--log_freq={max(1, min(25, steps // 4))}", "--env_eval_freq=0", "--trackio.enable=false", f"--seed={seed}",
+        f"--output_dir={out_dir}", f"--job_name={out_dir.name}", f"--dataset.video_backend={choose_video_backend()}",
+        *extra,
+    ]
 
 
 def subprocess_env() -> dict:

@@ -12,11 +12,17 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_temporalflow.sim.cli_runs import parse_train_losses, run_logged, subprocess_env, wilson_interval
+from lerobot_temporalflow.sim.cli_runs import (
+    VENV_BIN,
+    parse_train_losses,
+    run_logged,
+    subprocess_env,
+    tiny_train_argv,
+    wilson_interval,
+)
 from lerobot_temporalflow.sim.so101_env import ENV_TYPE
 from lerobot_temporalflow.video_backend import announce_video_backend, choose_video_backend
 
-VENV_BIN = Path(sys.executable).parent
 # `lerobot-eval` resolves --env.type while parsing, after importing lerobot_policy_* plugins. If the installed
 # plugin does not import lerobot_temporalflow.sim.so101_env yet, run LeRobot's eval main after importing it.
 _EVAL_SHIM = ("import sys, lerobot_temporalflow.sim.so101_env; from lerobot.scripts.lerobot_eval import main; "
@@ -44,16 +50,8 @@ def train(dataset_root: Path, out_dir: Path, *, history_mode: str = "queries", s
     ``memory`` = (frames, stride) with history_mode="mem": the pi05 + MEM baseline (see history_flags)."""
     dataset_root = Path(dataset_root).resolve()
     out_dir = Path(out_dir).resolve()
-    cmd = [
-        str(VENV_BIN / "lerobot-train"), "--policy.type=temporalflow", "--policy.model_size=tiny",
-        *history_flags(history_mode, memory), f"--dataset.repo_id=local/{dataset_root.name}",
-        f"--dataset.root={dataset_root}", "--policy.device=cpu", "--policy.push_to_hub=false",
-        "--policy.chunk_size=16", "--policy.n_action_steps=16", "--policy.tokenizer_max_length=64",
-        f"--steps={steps}", f"--batch_size={batch_size}", "--num_workers=0", f"--save_freq={steps}",
-        f"--log_freq={max(1, min(25, steps // 4))}", "--env_eval_freq=0", "--trackio.enable=false", f"--seed={seed}",
-        f"--output_dir={out_dir}", f"--job_name={out_dir.name}", f"--dataset.video_backend={choose_video_backend()}",
-        *extra,
-    ]
+    cmd = tiny_train_argv(dataset_root, out_dir, steps=steps, batch_size=batch_size, seed=seed,
+                          extra=[*history_flags(history_mode, memory), *extra])
     if lr is not None:
         cmd += [f"--policy.optimizer_lr={lr}"]
     log = log or out_dir.parent / f"{out_dir.name}.train.log"
