@@ -1,5 +1,5 @@
 """Registration with LeRobot: the ``temporalflow`` policy type (``--policy.type=temporalflow``), the env types
-``temporalflow_toy`` and ``so101_pickplace``, the rollout inference type ``temporalflow_remote``, the dataset hooks
+``temporalflow_toy``, ``so101_pickplace`` and ``so101_sweep``, the rollout inference type ``temporalflow_remote``, the dataset hooks
 that load the history camera at its offsets (``dataset_hooks``) and the one-line torchcodec warning
 (``video_backend``).
 
@@ -26,7 +26,7 @@ def register() -> None:
     from .inference import remote_client  # noqa: F401
     # Env types for lerobot-eval: temporalflow_toy (CI's fast env) and so101_pickplace (SO-101 with a visible goal;
     # its simulator package is imported only when the env is built).
-    from .sim import fake_env, so101_env  # noqa: F401
+    from .sim import fake_env, so101_env, so101_sweep  # noqa: F401
 
     dataset_hooks.install()
     video_backend.install_log_filter()  # LeRobot's torchcodec fallback warning: one line

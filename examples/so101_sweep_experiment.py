@@ -1,0 +1,307 @@
+"""Does flow supervision make the policy use the robot's motion? The SO-101 sweep experiment, one command.
+
+    python examples/so101_sweep_experiment.py --out outputs/sweep            # record, label, every row x seed, table
+    python examples/so101_sweep_experiment.py --out outputs/sweep --table    # the table of what has finished
+
+On the sweep task (lerobot_temporalflow/sim/so101_sweep.py) most frames have a twin with the same image and
+joint-position state whose action chunk goes the other way; the direction is only in the robot's motion. Every row
+is the tiny preset trained from scratch with `lerobot-train` on the same demonstrations, once per seed:
+
+    pi05 (history_mode=none), multi_frame, mem (pi0.5 + MEM, t-16/t-8/t), queries lambda=0, 1 and 10
+
+and measured on held-out episodes (same noise per frame for every model):
+- the action error: squared error of the sampled chunk against the recorded one, in the policy's normalized action
+  units, on the ambiguous frames and on the others, next to the single-frame bound computed from the held-out
+  demonstrations (so101_sweep.single_frame_bound: no single-frame policy can go below it);
+- the flow-matching action loss on the same split;
+- `lerobot-temporalflow-diagnose`: removed / swapped / other-episode history;
+- `lerobot-eval --env.type=so101_sweep` success with its Wilson interval.
+
+Each row-seed writes its stages under OUT/runs/<row>/seed<k>/ and skips what exists; a killed training resumes from
+its last checkpoint (`lerobot-train --resume=true`, a checkpoint every --save-every steps), so the whole table
+survives being stopped. `--jobs 2` runs two row-seeds at once (one core each).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+
+from lerobot_temporalflow.sim.cli_runs import VENV_BIN, run_logged, tiny_train_argv, wilson_interval  # noqa: E402
+from lerobot_temporalflow.sim.so101_runs import history_flags  # noqa: E402
+
+# name -> (history_mode, flow_loss_weight or None, MEM (frames, stride) or None)
+ROWS = {
+    "pi05": ("none", None, None),
+    "multi_frame": ("multi_frame", None, None),
+    "mem": ("mem", None, (3, 8)),
+    "queries_l0": ("queries", 0.0, None),
+    "queries_l1": ("queries", 1.0, None),
+    "queries_l10": ("queries", 10.0, None),
+}
+SINGLE_FRAME_ROWS = ("pi05",)
+T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
+
+
+# ------------------------------------------------------------------------------------------------ stages
+def train_stage(run: Path, train_root: Path, row: str, seed: int, a) -> Path:
+    """lerobot-train of one row-seed; resumes a killed run from its last checkpoint. Returns the checkpoint."""
+    mode, lam, memory = ROWS[row]
+    out = run / "train"
+    last = out / "checkpoints" / "last"
+    done = last / "pretrained_model" / "model.safetensors"
+    step_file = last / "training_state" / "training_step.json"
+    if done.is_file() and json.loads(step_file.read_text())["step"] >= a.steps:
+        return last / "pretrained_model"
+    log = run / f"train.{time.strftime('%Y%m%d-%H%M%S')}.log"
+    if done.is_file():  # a checkpoint before the end: LeRobot's own resume
+        cmd = [str(VENV_BIN / "lerobot-train"), f"--config_path={last / 'pretrained_model' / 'train_config.json'}",
+               "--resume=true"]
+    else:
+        shutil.rmtree(out, ignore_errors=True)  # started but no checkpoint yet: start again
+        extra = [*history_flags(mode, memory), f"--policy.optimizer_lr={a.lr}",
+                 f"--policy.scheduler_warmup_steps={max(1, a.steps // 15)}",
+                 f"--policy.scheduler_decay_steps={a.steps}", "--policy.scheduler_decay_lr=1e-5",
+                 f"--save_freq={min(a.save_every, a.steps)}"]
+        if lam is not None:
+            extra.append(f"--policy.flow_loss_weight={lam}")
+        cmd = tiny_train_argv(train_root, out, steps=a.steps, batch_size=a.batch_size, seed=seed, extra=extra)
+    run_logged(["nice", "-n", str(a.nice), *cmd], log)
+    if not done.is_file():
+        raise RuntimeError(f"{row} seed {seed}: lerobot-train wrote no checkpoint at {done}; see {log}")
+    return last / "pretrained_model"
+
+
+def measure_stage(run: Path, ckpt: Path, heldout: Path, a) -> dict:
+    out = run / "heldout.json"
+    if not out.is_file():
+        run_logged(["nice", "-n", str(a.nice), sys.executable, __file__, "measure", f"--checkpoint={ckpt}",
+                    f"--heldout={heldout}", f"--train={heldout.parent / 'train'}", f"--json={out}"], run / "heldout.log")
+    return json.loads(out.read_text())
+
+
+def diagnose_stage(run: Path, ckpt: Path, heldout: Path, a) -> dict:
+    out = run / "diagnose" / "diagnostics.json"
+    if not out.is_file():
+        run_logged(["nice", "-n", str(a.nice), str(VENV_BIN / "lerobot-temporalflow-diagnose"),
+                    f"--checkpoint={ckpt}", f"--dataset-root={heldout}", f"--out={out.parent}",
+                    f"--max-frames={a.diagnose_frames}"], run / "diagnose.log")
+    return json.loads(out.read_text())
+
+
+def eval_stage(run: Path, ckpt: Path, a) -> dict:
+    out = run / "eval"
+    info = out / "eval_info.json"
+    if not info.is_file():
+        shutil.rmtree(out, ignore_errors=True)
+        run_logged(["nice", "-n", str(a.nice), str(VENV_BIN / "lerobot-eval"), f"--policy.path={ckpt}",
+                    "--policy.device=cpu", "--env.type=so101_sweep", f"--env.episode_length={a.eval_length}",
+                    f"--eval.n_episodes={a.eval_episodes}", "--eval.batch_size=1", "--eval.use_async_envs=false",
+                    f"--seed={a.eval_seed}", f"--output_dir={out}"], run / "eval.log")
+    data = json.loads(info.read_text())
+    succ = [bool(s) for task in data["per_task"] for s in task["metrics"]["successes"]]
+    return {"successes": sum(succ), "n": len(succ)}
+
+
+def row_seed(root: Path, row: str, seed: int, a) -> dict:
+    run = root / "runs" / row / f"seed{seed}"
+    done = run / "done.json"
+    if done.is_file():
+        return json.loads(done.read_text())
+    run.mkdir(parents=True, exist_ok=True)
+    times = {}
+    t = time.perf_counter()
+    ckpt = train_stage(run, root / "data" / "train", row, seed, a)
+    times["train_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    heldout = measure_stage(run, ckpt, root / "data" / "heldout", a)
+    diag = diagnose_stage(run, ckpt, root / "data" / "heldout", a)
+    times["measure_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    ev = eval_stage(run, ckpt, a)
+    times["eval_s"] = time.perf_counter() - t
+    result = {"row": row, "seed": seed, "steps": a.steps, "batch_size": a.batch_size, "heldout": heldout,
+              "diagnose": {c: v.get("relative_change", {}) for c, v in diag["loss"].items() if c != "correct"},
+              "flow_epe": {rho: {"model": f["epe_px"]["mean"], "zero": f["zero_flow_epe_px"]["mean"]}
+                           for rho, f in diag.get("flow", {}).items() if "epe_px" in f},
+              "eval": ev, "seconds": times}
+    done.write_text(json.dumps(result, indent=1))
+    print(f"[{time.strftime('%H:%M:%S')}] {row} seed {seed} done: ambiguous {heldout['ambiguous']['error']:.4f}, "
+          f"other {heldout['other']['error']:.4f}, success {ev['successes']}/{ev['n']} "
+          f"({times['train_s'] / 60:.1f} min train)", flush=True)
+    return result
+
+
+# ------------------------------------------------------------------------------------------------ measure
+def measure(checkpoint: Path, heldout: Path, train: Path | None = None, seed: int = 0, batch_size: int = 8) -> dict:
+    """Held-out action error and flow-matching loss of a checkpoint on every held-out frame, split by the recorded
+    ambiguity flag, and the single-frame bound in the same (normalized) units."""
+    import torch
+    from lerobot.processor import NormalizerProcessorStep
+    from lerobot.utils.constants import ACTION
+
+    from lerobot_temporalflow.diagnostics import evaluate_batch, load, matched_noise_time
+    from lerobot_temporalflow.sim import so101_sweep
+
+    policy, pre, ds, _, _ = load(checkpoint, heldout)
+    cfg = policy.config
+    policy.config.flow_loss_weight = 0.0
+    normalizer = next(s for s in pre.steps if isinstance(s, NormalizerProcessorStep))
+
+    def normalize(chunks: np.ndarray) -> np.ndarray:
+        return normalizer._normalize_action(torch.as_tensor(chunks, dtype=torch.float32), inverse=False).numpy()
+
+    flags = np.asarray(ds.hf_dataset.with_format("numpy")["labels.ambiguous"]).reshape(-1).astype(bool)
+    err, fm = [], []
+    shape = (cfg.chunk_size, cfg.max_action_dim)
+    collate = torch.utils.data.default_collate
+    a_dim = cfg.output_features[ACTION].shape[0]
+    with torch.no_grad():
+        for s in range(0, len(ds), batch_size):
+            idx = list(range(s, min(len(ds), s + batch_size)))
+            batch = pre(collate([ds[i] for i in idx]))
+            noise, t = matched_noise_time(policy.model, idx, seed, shape, "cpu")
+            per_sample, _, _ = evaluate_batch(policy, batch, noise, t)
+            fm += per_sample.tolist()
+            pred = policy._predict_chunk(batch, noise=noise)[:, :, :a_dim]  # (B, chunk, A), normalized
+            target = batch[ACTION][:, :, :a_dim]
+            valid = (~batch["action_is_pad"]).float()[..., None].expand_as(target)  # (B, chunk) -> (B, chunk, A)
+            err += (((pred - target) ** 2 * valid).flatten(1).sum(1) / valid.flatten(1).sum(1)).tolist()
+    err, fm = np.asarray(err), np.asarray(fm)
+    bound = so101_sweep.single_frame_bound(heldout, train, normalize=normalize, chunk_size=cfg.chunk_size)
+
+    def split(mask):
+        return {"error": float(err[mask].mean()), "flow_matching_loss": float(fm[mask].mean()), "frames": int(mask.sum())}
+
+    return {"ambiguous": split(flags), "other": split(~flags), "bound": bound, "history_mode": cfg.history_mode,
+            "flow_loss_weight": cfg.flow_loss_weight, "tokenizer_max_length": cfg.tokenizer_max_length}
+
+
+# ------------------------------------------------------------------------------------------------ table
+def interval(values) -> str:
+    v = np.asarray(values, float)
+    if len(v) < 2:
+        return f"{v.mean():.4f}" if len(v) else "–"
+    half = T95.get(len(v) - 1, 1.96) * v.std(ddof=1) / math.sqrt(len(v))
+    return f"{v.mean():.4f} ± {half:.4f}"
+
+
+def pct(values) -> str:
+    v = 100 * np.asarray(values, float)
+    if len(v) < 2:
+        return f"{v.mean():+.1f} %" if len(v) else "–"
+    half = T95.get(len(v) - 1, 1.96) * v.std(ddof=1) / math.sqrt(len(v))
+    return f"{v.mean():+.1f} ± {half:.1f} %"
+
+
+def table(root: Path) -> str:
+    done = [json.loads(p.read_text()) for p in sorted((root / "runs").glob("*/seed*/done.json"))]
+    if not done:
+        return "no row-seed has finished yet"
+    bound = done[0]["heldout"]["bound"]
+    lines = [
+        f"Held-out: {done[0]['heldout']['ambiguous']['frames']} ambiguous + {done[0]['heldout']['other']['frames']} "
+        f"other frames. Single-frame bound on the ambiguous frames: {bound['bound']:.4f} (normalized action units, "
+        f"{bound['twin_pairs']} twin pairs in {bound['groups']} groups of byte-identical image + state).", "",
+        "| row | seeds | action error, ambiguous | action error, other | FM loss, ambiguous | removed | swapped | "
+        "other episode | EPE t-8 / zero px | success (Wilson 95 %) | train min |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for row in ROWS:
+        rs = [d for d in done if d["row"] == row]
+        if not rs:
+            continue
+        diag = lambda c: pct([r["diagnose"][c]["rel"] for r in rs if c in r["diagnose"]])  # noqa: E731
+        epe = [r["flow_epe"] for r in rs if r["flow_epe"]]
+        k, n = sum(r["eval"]["successes"] for r in rs), sum(r["eval"]["n"] for r in rs)
+        lo, hi = wilson_interval(k, n)
+        epe_s = (f"{np.mean([e[next(iter(e))]['model'] for e in epe]):.1f} / "
+                 f"{np.mean([e[next(iter(e))]['zero'] for e in epe]):.1f}") if epe else "–"
+        lines.append(
+            f"| {row} | {len(rs)} | {interval([r['heldout']['ambiguous']['error'] for r in rs])} | "
+            f"{interval([r['heldout']['other']['error'] for r in rs])} | "
+            f"{interval([r['heldout']['ambiguous']['flow_matching_loss'] for r in rs])} | {diag('removed')} | "
+            f"{diag('swapped')} | {diag('other_episode')} | {epe_s} | {k}/{n} [{lo:.2f}, {hi:.2f}] | "
+            f"{np.mean([r['seconds']['train_s'] for r in rs]) / 60:.1f} |")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------------ main
+def prepare_data(root: Path, a) -> None:
+    from lerobot_temporalflow.sim.so101_sweep import label_sweep_dataset, record_sweep_dataset, single_frame_bound
+
+    for name, n, seed in (("train", a.episodes, a.data_seed), ("heldout", a.heldout_episodes, a.data_seed + 1)):
+        ds = root / "data" / name
+        if not (ds / "temporal_flow").is_dir():
+            print(record_sweep_dataset(ds, n, seed, overwrite=True, progress=not a.quiet), flush=True)
+            print(label_sweep_dataset(ds, num_workers=1, progress=not a.quiet), flush=True)
+    proof = root / "data" / "single_frame_bound.json"
+    if not proof.is_file():
+        proof.write_text(json.dumps(single_frame_bound(root / "data" / "heldout", root / "data" / "train"), indent=1))
+    print("single-frame bound (radians^2):", proof.read_text(), flush=True)
+
+
+def main(argv=None):
+    if argv is None and len(sys.argv) > 1 and sys.argv[1] == "measure":
+        p = argparse.ArgumentParser()
+        p.add_argument("cmd")
+        p.add_argument("--checkpoint", type=Path, required=True)
+        p.add_argument("--heldout", type=Path, required=True)
+        p.add_argument("--train", type=Path, default=None)
+        p.add_argument("--json", type=Path, required=True)
+        m = p.parse_args()
+        res = measure(m.checkpoint, m.heldout, m.train)
+        m.json.write_text(json.dumps(res, indent=1))
+        return res
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("outputs/sweep"))
+    p.add_argument("--rows", nargs="+", default=list(ROWS), choices=list(ROWS))
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--episodes", type=int, default=40)
+    p.add_argument("--heldout-episodes", type=int, default=5)
+    p.add_argument("--data-seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=1500)
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--lr", type=float, default=5e-4)
+    p.add_argument("--save-every", type=int, default=250)
+    p.add_argument("--diagnose-frames", type=int, default=96)
+    p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--eval-length", type=int, default=120)
+    p.add_argument("--eval-seed", type=int, default=100_000)
+    p.add_argument("--jobs", type=int, default=1)
+    p.add_argument("--nice", type=int, default=10)
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--table", action="store_true", help="print the table of finished row-seeds and stop")
+    a = p.parse_args(argv)
+    root = a.out.resolve()
+    if a.table:
+        print(table(root))
+        return None
+    prepare_data(root, a)
+    order = [(row, seed) for seed in range(a.seeds) for row in a.rows]  # every row's seed 0 first
+    with ThreadPoolExecutor(max_workers=a.jobs) as pool:
+        results = list(pool.map(lambda rs: row_seed(root, rs[0], rs[1], a), order))
+    text = table(root)
+    (root / "table.md").write_text(text + "\n")
+    print(text)
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,475 @@
+"""SO-101 sweep: a task whose action the current frame cannot tell, and the robot's own recent motion can.
+
+    python -m lerobot_temporalflow.sim.so101_sweep record --root DIR --num-episodes N --seed S [--label]
+    python -m lerobot_temporalflow.sim.so101_sweep bound --root DIR      # the single-frame bound of a recording
+    lerobot-eval --policy.path=CKPT --env.type=so101_sweep --eval.n_episodes=10 --eval.batch_size=1
+
+The arm holds a posture drawn per episode (shoulder lift, elbow, wrist flex and roll, jaw) and swings its shoulder
+pan from the left end to the right end and back, ``N_STROKES`` strokes of ``STROKE_FRAMES`` frames each, on a
+cosine profile (zero speed at the ends, no saturation). Every pan angle strictly between the ends is passed going
+right and going left, so those frames show the same image and the same ``observation.state`` (joint positions only,
+what LeRobot's real SO-101 follower reports) while their action chunks go opposite ways. The direction is in the
+robot's motion over the last 8 and 15 frames, which the flow labels see; nothing else in the scene moves.
+
+The env is kinematic: an action is the six joint targets (radians, JOINT_NAMES order, LeRobot's SO-101 action
+layout), and the arm reaches them within one tick up to ``MAX_JOINT_STEP`` per joint, so a pose is exactly the
+commanded one and twin frames are bitwise equal. Frames are rendered from so101_env's decimated twin of the pick
+scene (the block sits still at its place). Success: the pan reaches the two ends alternately ``N_STROKES`` times,
+starting from the left end.
+
+The recorder stores, outside ``observation.*`` (no policy reads them): the joint angles for the labels
+(``labels.joint_pos``), the stroke, the pose index along the stroke profile, the direction, and ``labels.ambiguous``:
+1 where the same pose occurs in the episode with the opposite direction. ``single_frame_bound`` proves the
+ambiguity from the recorded data alone: it groups frames by their exact image and state bytes and measures the
+spread of the action chunks within each group, which no function of one frame can go below.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+from gymnasium.envs.registration import registry as gym_registry  # noqa: E402
+from lerobot.configs import FeatureType, PolicyFeature  # noqa: E402
+from lerobot.envs.configs import EnvConfig  # noqa: E402
+from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE  # noqa: E402
+
+from lerobot_temporalflow.sim.so101_env import CAMERA, JOINT_NAMES  # noqa: E402
+
+GYM_ID = "temporalflow/SO101Sweep-v0"
+ENV_TYPE = "so101_sweep"
+TASK = "sweep the arm from side to side four times"
+FPS = 10
+IMAGE_SIZE = 128
+CAMERA_KEY = f"observation.images.{CAMERA}"
+STROKE_FRAMES = 20  # one end to the other: 2 s at 10 fps; t-8 and t-15 lie inside the current or the last stroke
+N_STROKES = 4
+PAN_END = 0.7  # radians either side of straight ahead: the arm stays in the front camera's view
+END_TOLERANCE = 0.05  # radians: an end counts as reached within this
+MAX_JOINT_STEP = 0.25  # radians per tick (the profile's peak is PAN_END * pi / STROKE_FRAMES = 0.11)
+# Per-episode posture of the joints that hold still: uniform in these ranges (radians), JOINT_NAMES[1:] order.
+POSTURE_LOW = np.array([-0.4, -0.4, -0.4, -0.3, 0.0])
+POSTURE_HIGH = np.array([0.4, 0.4, 0.4, 0.3, 0.5])
+EPISODE_LENGTH = N_STROKES * STROKE_FRAMES + 40  # lerobot-eval's budget: the demos need N_STROKES * STROKE_FRAMES
+RECORDING_META = "meta/so101_sweep_recording.json"
+ACTION_NAMES = [f"{j}.pos" for j in JOINT_NAMES]
+STATE_NAMES = [f"{j}.pos" for j in JOINT_NAMES]
+
+
+# ----------------------------------------------------------------------------------------------- the script
+def pan_profile(stroke_frames: int = STROKE_FRAMES) -> np.ndarray:
+    """(stroke_frames + 1,) pan angles of one left-to-right stroke: a cosine from -PAN_END to +PAN_END. The
+    right-to-left stroke passes the same values in reverse, so twin poses are equal to the bit."""
+    return -PAN_END * np.cos(np.pi * np.arange(stroke_frames + 1) / stroke_frames)
+
+
+def pose_index(t: int, stroke_frames: int = STROKE_FRAMES) -> tuple[int, int, int]:
+    """(stroke, index k into pan_profile, direction +1 right / -1 left) of frame t."""
+    stroke, s = divmod(int(t), stroke_frames)
+    right = stroke % 2 == 0
+    return stroke, (s if right else stroke_frames - s), (1 if right else -1)
+
+
+def scripted_joints(posture: np.ndarray, n_strokes: int = N_STROKES, stroke_frames: int = STROKE_FRAMES) -> np.ndarray:
+    """(n_strokes * stroke_frames + 1, 6) joint positions of a whole demonstration: frame t's pose, the last row the
+    final pose. The action of frame t is row t + 1."""
+    profile = pan_profile(stroke_frames)
+    rows = []
+    for t in range(n_strokes * stroke_frames + 1):
+        _, k, _ = pose_index(t, stroke_frames)
+        rows.append(np.concatenate([[profile[k]], posture]))
+    return np.asarray(rows)
+
+
+# ----------------------------------------------------------------------------------------------- env
+class SO101SweepEnv(gym.Env):
+    """The sweep task for gymnasium / lerobot-eval: ``pixels.front`` + ``agent_pos`` (6 joint positions)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": FPS}
+
+    def __init__(self, observation_height: int = IMAGE_SIZE, observation_width: int = IMAGE_SIZE,
+                 render_mode: str = "rgb_array"):
+        import mujoco
+
+        from lerobot_temporalflow.sim.so101_env import render_twin_model
+
+        self.render_mode = render_mode
+        self.height, self.width = observation_height, observation_width
+        self.model = render_twin_model()
+        self.model.vis.global_.offwidth = max(self.model.vis.global_.offwidth, observation_width)
+        self.model.vis.global_.offheight = max(self.model.vis.global_.offheight, observation_height)
+        self.data = mujoco.MjData(self.model)
+        self._renderer = None
+        self._qpos_adr = np.array([self.model.joint(j).qposadr[0] for j in JOINT_NAMES])
+        self.joint_low = np.array([self.model.joint(j).range[0] for j in JOINT_NAMES], dtype=np.float32)
+        self.joint_high = np.array([self.model.joint(j).range[1] for j in JOINT_NAMES], dtype=np.float32)
+        self.task = self.task_description = TASK  # lerobot-eval's add_envs_task reads these
+        self.observation_space = gym.spaces.Dict({
+            "pixels": gym.spaces.Dict({CAMERA: gym.spaces.Box(0, 255, (observation_height, observation_width, 3),
+                                                              np.uint8)}),
+            "agent_pos": gym.spaces.Box(self.joint_low, self.joint_high, dtype=np.float32),
+        })
+        self.action_space = gym.spaces.Box(self.joint_low, self.joint_high, dtype=np.float32)
+        self.q = np.zeros(len(JOINT_NAMES))
+        self.posture = np.zeros(len(JOINT_NAMES) - 1)
+        self.ends_reached = 0
+
+    # ---------------------------------------------------------------------------------------------- gym API
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.posture = self.np_random.uniform(POSTURE_LOW, POSTURE_HIGH)
+        self.q = np.concatenate([[-PAN_END], self.posture])
+        self.ends_reached = 0
+        return self._observation(), {"is_success": False, "ends_reached": 0}
+
+    def step(self, action):
+        target = np.asarray(action, dtype=np.float64).reshape(len(JOINT_NAMES))
+        move = target - self.q
+        # a reachable target is taken as is (q + (target - q) is not target in floating point)
+        reached = np.where(np.abs(move) <= MAX_JOINT_STEP, target, self.q + np.clip(move, -MAX_JOINT_STEP,
+                                                                                    MAX_JOINT_STEP))
+        self.q = np.clip(reached, self.joint_low.astype(np.float64), self.joint_high.astype(np.float64))
+        next_end = PAN_END if self.ends_reached % 2 == 0 else -PAN_END  # right first, then alternating
+        if abs(self.q[0] - next_end) <= END_TOLERANCE:
+            self.ends_reached += 1
+        success = self.ends_reached >= N_STROKES
+        return self._observation(), float(success), success, False, {"is_success": success,
+                                                                       "ends_reached": self.ends_reached}
+
+    def _observation(self) -> dict:
+        return {"pixels": {CAMERA: self.render()}, "agent_pos": self.q.astype(np.float32)}
+
+    def render(self) -> np.ndarray:
+        import mujoco
+
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, self.height, self.width)
+        self.data.qpos[self._qpos_adr] = self.q
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_comPos(self.model, self.data)  # the block light targets the block's subtree com
+        mujoco.mj_camlight(self.model, self.data)
+        self._renderer.update_scene(self.data, camera=CAMERA)
+        self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False  # as so101_env's twin render
+        return self._renderer.render()
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+if GYM_ID not in gym_registry:
+    gym.register(id=GYM_ID, entry_point=SO101SweepEnv, max_episode_steps=EPISODE_LENGTH)
+
+
+@EnvConfig.register_subclass(ENV_TYPE)
+@dataclass
+class SO101SweepEnvConfig(EnvConfig):
+    """`--env.type=so101_sweep`: the dataset keys of `record_sweep_dataset`, no rename map needed."""
+
+    task: str | None = "SO101Sweep-v0"
+    fps: int = FPS
+    episode_length: int = EPISODE_LENGTH
+    observation_height: int = IMAGE_SIZE
+    observation_width: int = IMAGE_SIZE
+    features: dict[str, PolicyFeature] = field(
+        default_factory=lambda: {
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(len(JOINT_NAMES),)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(len(JOINT_NAMES),)),
+            f"pixels/{CAMERA}": PolicyFeature(type=FeatureType.VISUAL, shape=(IMAGE_SIZE, IMAGE_SIZE, 3)),
+        }
+    )
+    features_map: dict[str, str] = field(
+        default_factory=lambda: {ACTION: ACTION, "agent_pos": OBS_STATE, f"pixels/{CAMERA}": f"{OBS_IMAGES}.{CAMERA}"}
+    )
+
+    def __post_init__(self):
+        if self.observation_height <= 0 or self.observation_width <= 0:
+            raise ValueError(
+                f"observation_height/width must be positive, got {self.observation_height}x{self.observation_width}"
+            )
+        if self.episode_length < N_STROKES * STROKE_FRAMES:
+            raise ValueError(f"episode_length={self.episode_length}: the sweep needs {N_STROKES * STROKE_FRAMES} "
+                             "steps at the demonstrations' speed")
+        self.features[f"pixels/{CAMERA}"] = PolicyFeature(
+            type=FeatureType.VISUAL, shape=(self.observation_height, self.observation_width, 3)
+        )
+
+    @property
+    def package_name(self) -> str:
+        return __name__  # importing this module registers GYM_ID (also inside AsyncVectorEnv workers)
+
+    @property
+    def gym_id(self) -> str:
+        return GYM_ID
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {"observation_height": self.observation_height, "observation_width": self.observation_width,
+                "max_episode_steps": self.episode_length}
+
+
+# ----------------------------------------------------------------------------------------------- recording
+def dataset_features(height: int = IMAGE_SIZE, width: int = IMAGE_SIZE) -> dict:
+    return {
+        CAMERA_KEY: {"dtype": "image", "shape": (height, width, 3), "names": ["height", "width", "channels"]},
+        "observation.state": {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": STATE_NAMES},
+        "action": {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": ACTION_NAMES},
+        "labels.joint_pos": {"dtype": "float32", "shape": (len(JOINT_NAMES),), "names": list(JOINT_NAMES)},
+        "labels.stroke": {"dtype": "int64", "shape": (1,), "names": ["stroke"]},
+        "labels.pose_index": {"dtype": "int64", "shape": (1,), "names": ["k"]},
+        "labels.direction": {"dtype": "int64", "shape": (1,), "names": ["direction"]},
+        "labels.ambiguous": {"dtype": "int64", "shape": (1,), "names": ["ambiguous"]},
+    }
+
+
+@dataclass
+class SweepRecording:
+    root: str
+    num_episodes: int
+    frames: int
+    ambiguous_frames: int
+    seconds: float
+    episode_seeds: list[int] = field(default_factory=list)
+
+    def __str__(self):
+        return (f"{self.root}: {self.num_episodes} episodes, {self.frames} frames ({self.ambiguous_frames} ambiguous), "
+                f"{self.seconds:.1f} s")
+
+
+def scripted_episode(env: SO101SweepEnv, seed: int) -> list[dict]:
+    """The demonstration from reset(seed): frames of (observation before the action, action, extras)."""
+    obs, _ = env.reset(seed=int(seed))
+    joints = scripted_joints(env.posture)
+    directions_at = {}  # pose index -> directions it is passed in (the ambiguity flag)
+    for t in range(len(joints) - 1):
+        _, k, direction = pose_index(t)
+        directions_at.setdefault(k, set()).add(direction)
+    frames = []
+    for t in range(len(joints) - 1):
+        if not np.array_equal(env.q, joints[t]):
+            raise RuntimeError(f"seed {seed} frame {t}: the env's pose {env.q} is not the script's {joints[t]}")
+        stroke, k, direction = pose_index(t)
+        frames.append({
+            CAMERA_KEY: obs["pixels"][CAMERA],
+            "observation.state": obs["agent_pos"],
+            "action": joints[t + 1].astype(np.float32),
+            "labels.joint_pos": joints[t].astype(np.float32),
+            "labels.stroke": np.array([stroke], dtype=np.int64),
+            "labels.pose_index": np.array([k], dtype=np.int64),
+            "labels.direction": np.array([direction], dtype=np.int64),
+            "labels.ambiguous": np.array([int(len(directions_at[k]) > 1)], dtype=np.int64),
+        })
+        obs, _, _, _, info = env.step(joints[t + 1])  # the env counts an end within END_TOLERANCE: it may end early
+    if not info["is_success"]:
+        raise RuntimeError(f"seed {seed}: the scripted sweep did not succeed ({info})")
+    return frames
+
+
+def record_sweep_dataset(root, num_episodes: int, seed: int = 0, *, image_size: int = IMAGE_SIZE,
+                         overwrite: bool = False, progress: bool = True) -> SweepRecording:
+    """Record ``num_episodes`` scripted sweeps into a new LeRobotDataset v3 at ``root`` (written to a sibling temp
+    dir and renamed: ``root`` is absent or complete). Episode i resets with the i-th draw of
+    ``np.random.default_rng(seed)``; the embodiment for this image size and the simulator's robot masks (for
+    lerobot-temporalflow-check) travel with the data."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from tqdm.auto import tqdm
+
+    from lerobot_temporalflow.data.label_store import atomic_directory
+    from lerobot_temporalflow.data.sim_masks import write_robot_masks
+    from lerobot_temporalflow.sim.so101 import embodiment_yaml_text, front_camera_calibration
+    from lerobot_temporalflow.sim.so101_env import RobotSegmenter, reference_scene_model
+    from lerobot_temporalflow.video_backend import choose_video_backend
+
+    if num_episodes < 1:
+        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
+    root = Path(root).expanduser().resolve()
+    seeds = [int(s) for s in np.random.default_rng(seed).integers(0, 2**31 - 1, size=num_episodes)]
+    t0 = time.perf_counter()
+    frames_total = ambiguous = 0
+    with atomic_directory(root, overwrite) as tmp:
+        env = SO101SweepEnv(image_size, image_size)
+        segment = RobotSegmenter(reference_scene_model(), image_size)
+        try:
+            ds = LeRobotDataset.create(repo_id=f"local/{root.name}", fps=FPS, root=tmp, robot_type="so101",
+                                       features=dataset_features(image_size, image_size), use_videos=False,
+                                       video_backend=choose_video_backend())
+            masks = []
+            for s in tqdm(seeds, unit="ep", desc=f"so101 sweeps {root.name}", disable=not progress):
+                for f in scripted_episode(env, s):
+                    ds.add_frame({**f, "task": TASK})
+                    masks.append(segment(f["labels.joint_pos"]))
+                    frames_total += 1
+                    ambiguous += int(f["labels.ambiguous"][0])
+                ds.save_episode()
+            ds.finalize()
+            write_robot_masks(tmp, CAMERA_KEY, np.arange(len(masks)), np.stack(masks))
+            calib = front_camera_calibration(env.model, image_size, image_size)
+        finally:
+            segment.close()
+            env.close()
+        report = SweepRecording(str(root), num_episodes, frames_total, ambiguous, time.perf_counter() - t0, seeds)
+        meta = {"report": asdict(report),
+                "env": {"gym_id": GYM_ID, "env_type": ENV_TYPE, "fps": FPS, "image_size": image_size, "task": TASK,
+                        "stroke_frames": STROKE_FRAMES, "n_strokes": N_STROKES, "pan_end": PAN_END},
+                "calibration": {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in calib.items()},
+                "joint_names": list(JOINT_NAMES)}
+        (tmp / RECORDING_META).write_text(json.dumps(meta, indent=1))
+        (tmp / "meta" / "so101_front.yaml").write_text(embodiment_yaml_text(calib))
+    return report
+
+
+def label_sweep_dataset(root, **kwargs):
+    """label_dataset with the embodiment recorded next to the data (the front camera at the recording's size)."""
+    from lerobot_temporalflow.data.labelling import label_dataset
+
+    root = Path(root)
+    return label_dataset(root, root / "meta" / "so101_front.yaml", **kwargs)
+
+
+# ----------------------------------------------------------------------------------------------- the bound
+def observation_key(image: np.ndarray, state: np.ndarray) -> bytes:
+    """Exact identity of what a single-frame policy sees: the image and the state, byte for byte."""
+    return hashlib.sha1(np.ascontiguousarray(image).tobytes() + np.ascontiguousarray(state).tobytes()).digest()
+
+
+def twin_groups(keys: list[bytes]) -> list[np.ndarray]:
+    """Indices of the frames that share an observation key, for every key held by two frames or more."""
+    groups: dict[bytes, list[int]] = {}
+    for i, k in enumerate(keys):
+        groups.setdefault(k, []).append(i)
+    return [np.asarray(g) for g in groups.values() if len(g) > 1]
+
+
+def within_group_error(targets: np.ndarray, valid: np.ndarray, groups: list[np.ndarray]) -> np.ndarray:
+    """Per frame of each group: the squared error of the group's mean target, per valid element (the best any
+    function of the shared observation can do on that group: the mean minimises the squared error). targets (N,
+    ...) and valid (N, ...) broadcastable; returns (N,) with NaN for frames in no group."""
+    out = np.full(len(targets), np.nan)
+    for g in groups:
+        w = np.broadcast_to(valid[g], targets[g].shape).astype(np.float64)
+        mean = (targets[g] * w).sum(0) / np.maximum(w.sum(0), 1e-12)  # element-wise over the group's valid entries
+        err = ((targets[g] - mean) ** 2 * w).reshape(len(g), -1).sum(1) / np.maximum(w.reshape(len(g), -1).sum(1), 1)
+        out[g] = err
+    return out
+
+
+def load_frames(root, chunk_size: int = 16) -> dict:
+    """A recording read back from the dataset: ``keys`` (observation_key per frame), ``flags`` (labels.ambiguous),
+    ``episode``, ``chunks`` (N, chunk, A) and ``valid`` (N, chunk) as LeRobot builds action chunks (the episode's last
+    action repeated past its end, marked invalid), ``states`` (N, S), ``pose_index`` and ``direction`` (N,)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_temporalflow.video_backend import choose_video_backend
+
+    root = Path(root).resolve()
+    ds = LeRobotDataset(f"local/{root.name}", root=root, video_backend=choose_video_backend(), return_uint8=True)
+    hf = ds.hf_dataset.with_format("numpy")
+    episode = np.asarray(hf["episode_index"]).reshape(-1)
+    actions = np.asarray(hf["action"])
+    states = np.asarray(hf["observation.state"])
+    idx = np.arange(len(actions))[:, None] + np.arange(chunk_size)[None]  # (N, chunk)
+    ends = np.array([np.flatnonzero(episode == e).max() for e in episode])  # last frame of each frame's episode
+    return {
+        "keys": [observation_key(np.asarray(ds[i][CAMERA_KEY]), states[i]) for i in range(len(ds))],
+        "flags": np.asarray(hf["labels.ambiguous"]).reshape(-1).astype(bool),
+        "episode": episode,
+        "chunks": actions[np.minimum(idx, ends[:, None])],  # (N, chunk, A)
+        "valid": idx <= ends[:, None],
+        "states": states,
+        "pose_index": np.asarray(hf["labels.pose_index"]).reshape(-1),
+        "direction": np.asarray(hf["labels.direction"]).reshape(-1),
+    }
+
+
+def _chunk_error(pred: np.ndarray, target: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(N,) squared error per valid element; pred/target (N, chunk, A), valid (N, chunk)."""
+    w = np.broadcast_to(valid[..., None], target.shape).astype(np.float64)
+    return ((pred - target) ** 2 * w).reshape(len(target), -1).sum(1) / w.reshape(len(target), -1).sum(1)
+
+
+def phase_policy_error(train: dict, test: dict, normalize, with_direction: bool) -> np.ndarray:
+    """A policy fitted on ``train`` that predicts a chunk as the current joint positions plus the mean offset the
+    demonstrations take from them at the same phase: the pose index alone (what one frame shows) or the pose index
+    and the direction of motion (the true phase). Per test frame: its squared chunk error, normalized units."""
+    def phase(d):
+        return list(zip(d["pose_index"], d["direction"])) if with_direction else [(k,) for k in d["pose_index"]]
+
+    sums: dict[tuple, list[np.ndarray]] = {}
+    for p, chunk, state, valid in zip(phase(train), train["chunks"], train["states"], train["valid"], strict=True):
+        acc = sums.setdefault(p, [0.0, 0.0])
+        acc[0] = acc[0] + (chunk - state[None]) * valid[:, None]  # padded steps (past the episode's end) left out
+        acc[1] = acc[1] + valid[:, None]
+    mean_offset = {p: total / np.maximum(count, 1) for p, (total, count) in sums.items()}
+    pred = np.stack([state[None] + mean_offset[p] for p, state in zip(phase(test), test["states"], strict=True)])
+    return _chunk_error(normalize(pred), normalize(test["chunks"]), test["valid"])
+
+
+def single_frame_bound(root, train_root=None, normalize=None, chunk_size: int = 16) -> dict:
+    """The ambiguity of a recording, computed from its frames.
+
+    - ``bound``: mean over the flagged frames of the within-group squared error (within_group_error over groups of
+      byte-identical image + state): no single-frame policy's expected squared chunk error goes below it;
+    - ``twin_pairs``: frame pairs with the same image and state whose chunks differ;
+    - with ``train_root``: phase_policy_error fitted on that recording, given the pose index alone (a single-frame
+      policy: it cannot beat the bound) and given the true phase, pose index and direction (it should reach ~0).
+    ``normalize``: a function applied to the action chunks first (the policy's action normalization, so the numbers
+    are in the units of the policy's loss); None: radians."""
+    norm = normalize or (lambda a: a)
+    test = load_frames(root, chunk_size)
+    flags, chunks = test["flags"], test["chunks"]
+    groups = twin_groups(test["keys"])
+    err = within_group_error(norm(chunks), test["valid"][..., None], groups)
+    differing = sum(1 for g in groups for a in range(len(g)) for b in range(a + 1, len(g))
+                    if not np.array_equal(chunks[g[a]], chunks[g[b]]))
+    out = {"frames": len(chunks), "flagged": int(flags.sum()), "groups": len(groups), "twin_pairs": differing,
+           "flagged_in_groups": int(np.isfinite(err[flags]).sum()),
+           "bound": float(np.nanmean(err[flags])) if flags.any() else float("nan")}
+    if train_root is not None:
+        train = load_frames(train_root, chunk_size)
+        for name, with_direction in (("pose_only", False), ("true_phase", True)):
+            e = phase_policy_error(train, test, norm, with_direction)
+            out[f"phase_policy_{name}"] = float(e[flags].mean())
+            out[f"phase_policy_{name}_other"] = float(e[~flags].mean()) if (~flags).any() else float("nan")
+    return out
+
+
+# ----------------------------------------------------------------------------------------------- CLI
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m lerobot_temporalflow.sim.so101_sweep",
+                                description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("record", help="record scripted sweeps as a LeRobotDataset v3")
+    r.add_argument("--root", required=True, type=Path)
+    r.add_argument("--num-episodes", type=int, required=True)
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--image-size", type=int, default=IMAGE_SIZE)
+    r.add_argument("--overwrite", action="store_true")
+    r.add_argument("--label", action="store_true", help="also compute the flow labels (label sidecar)")
+    r.add_argument("--no-progress", action="store_true")
+    b = sub.add_parser("bound", help="the single-frame bound of a recording (radians^2 per chunk element)")
+    b.add_argument("--root", required=True, type=Path)
+    b.add_argument("--train-root", type=Path, default=None, help="fit the nearest-neighbour policies on this one")
+    a = p.parse_args(argv)
+    if a.cmd == "record":
+        rep = record_sweep_dataset(a.root, a.num_episodes, a.seed, image_size=a.image_size, overwrite=a.overwrite,
+                                   progress=not a.no_progress)
+        print(rep)
+        if a.label:
+            print(label_sweep_dataset(a.root))
+    else:
+        print(json.dumps(single_frame_bound(a.root, a.train_root), indent=1))
+
+
+if __name__ == "__main__":
+    main()
