@@ -276,8 +276,8 @@ def main(argv=None):
     p.add_argument("--episodes", type=int, default=40)
     p.add_argument("--heldout-episodes", type=int, default=5)
     p.add_argument("--data-seed", type=int, default=0)
-    p.add_argument("--steps", type=int, default=1500)
-    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--steps", type=int, default=1200)  # ~20 min per queries row-seed on one core here
+    p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--save-every", type=int, default=250)
     p.add_argument("--diagnose-frames", type=int, default=96)

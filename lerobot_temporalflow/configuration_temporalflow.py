@@ -1,6 +1,7 @@
 """TemporalFlowConfig: pi05's config plus the temporal pathway (paper §III-C) and a backbone-size preset."""
 
 import logging
+import math
 from dataclasses import dataclass
 
 from lerobot.configs.policies import PreTrainedConfig
@@ -68,6 +69,13 @@ class TemporalFlowConfig(PI05Config):
     # local rollout, a policy server, a replay). None: fresh noise per chunk, as pi05.
     inference_noise_seed: int | None = None
 
+    # The control rate (Hz) the history offsets count ticks at: training's dataset frames are taken as control
+    # ticks, so this is the dataset's fps unless set. Set it when the dataset's fps metadata is not the rate its
+    # frames were recorded at (e.g. frames recorded every env step at 20 Hz under a card that declares 10 fps).
+    # Saved with the checkpoint; lerobot-eval (--env.fps) and the policy server (execution.action_fps) refuse
+    # another rate (check_control_rate).
+    history_fps: float | None = None
+
     # pi05 overrides: the paper executes 16-step chunks, which the (15, 8) offsets are aligned to.
     n_action_steps: int = 16
 
@@ -105,6 +113,41 @@ class TemporalFlowConfig(PI05Config):
             )
         if self.tokenizer_name is None:
             self.tokenizer_name = PALIGEMMA_TOKENIZER if self.model_size == "full" else CHAR_TOKENIZER
+        if self.history_fps is not None and not self.history_fps > 0:
+            raise ValueError(f"history_fps={self.history_fps}: must be a positive control rate in Hz")
+
+    @property
+    def counts_frames(self) -> bool:
+        """History offsets (ours or MEM's memory_stride) are counted in frames, so they depend on the rate."""
+        return self.uses_history or self.uses_memory
+
+    def record_dataset_fps(self, dataset_fps: float, source: str) -> None:
+        """Training: the rate the history is learned at is the dataset's fps, unless history_fps overrides it."""
+        if not self.counts_frames:
+            return
+        if self.history_fps is None:
+            self.history_fps = float(dataset_fps)
+        elif not math.isclose(self.history_fps, float(dataset_fps)):
+            logging.warning(
+                "temporalflow: history_fps=%g overrides %s's fps metadata (%g): its frames are taken as control ticks "
+                "at %g Hz", self.history_fps, source, dataset_fps, self.history_fps)
+
+    def check_control_rate(self, control_fps: float, where: str) -> None:
+        """The history offsets count control ticks at history_fps: another control rate reads other past frames."""
+        if not self.counts_frames:
+            return
+        if self.history_fps is None:
+            logging.warning("temporalflow: this checkpoint records no history_fps (trained before it was saved); "
+                            "%s runs at %g Hz unchecked", where, control_fps)
+            return
+        if not math.isclose(self.history_fps, float(control_fps)):
+            raise ValueError(
+                f"{where} runs at {control_fps:g} Hz but this policy's history was trained at {self.history_fps:g} Hz "
+                f"(history_fps, saved in the checkpoint): t-{self.history_offsets[0]} would read "
+                f"{self.history_offsets[0] / float(control_fps):g} s back instead of "
+                f"{self.history_offsets[0] / self.history_fps:g} s. Run at {self.history_fps:g} Hz, or, if the "
+                f"training dataset's fps metadata was wrong, retrain with --policy.history_fps=<its real rate>"
+            )
 
     def _check_memory_fields(self) -> None:
         """history_mode=mem and pi05's MEM fields go together; nothing combines MEM with our history silently."""

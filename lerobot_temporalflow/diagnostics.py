@@ -181,7 +181,7 @@ def evaluate_batch(policy, batch: dict, noise: Tensor, time: Tensor) -> tuple[Te
     images, img_masks, tokens, masks, history = policy._model_inputs(batch)
     actions = policy.prepare_action(batch)
     action_losses, flow_preds = policy.model.forward(images, img_masks, tokens, masks, actions, noise, time, history,
-                                                     prefix_mask=None)
+                                                     prefix_mask=None, decode_flow=True)
     action_losses = action_losses[:, :, : policy.config.output_features[ACTION].shape[0]]
     is_pad = batch.get("action_is_pad")
     loss_mask = None if is_pad is None else torch.as_tensor(is_pad, dtype=torch.bool, device=action_losses.device)

@@ -50,6 +50,8 @@ class TemporalFlowPolicy(PI05Policy):
     def __init__(self, config: TemporalFlowConfig, dataset_meta=None, **kwargs):
         super().__init__(config)  # validate_features, RTC processor, model, checkpointing, device, reset()
         self.label_lookup = None
+        if dataset_meta is not None and getattr(dataset_meta, "fps", None):
+            config.record_dataset_fps(dataset_meta.fps, f"dataset {getattr(dataset_meta, 'repo_id', '?')}")
         if dataset_meta is not None and config.trains_flow:
             self.label_lookup = _open_label_lookup(config, dataset_meta)
         if config.init_from_pi05 and not _LOADING_CHECKPOINT.get():
@@ -145,7 +147,14 @@ class TemporalFlowPolicy(PI05Policy):
             )
         is_pad = batch.get(f"{cam}_is_pad")
         if is_pad is None:
-            is_pad = torch.zeros(frames.shape[:2], dtype=torch.bool, device=frames.device)
+            # "all valid" would be a guess: an episode start's clamped frames would enter as real motion and the
+            # invalid-frame embedding would never train. LeRobotDataset writes the key at the config's delta indices.
+            raise KeyError(
+                f"{cam}: a (B, {n_hist + 1}, C, H, W) history batch needs {cam}_is_pad (B, {n_hist + 1}) bool, which "
+                f"LeRobotDataset writes for delta_timestamps; the batch has {sorted(k for k in batch if 'is_pad' in k)}"
+            )
+        if tuple(is_pad.shape) != tuple(frames.shape[:2]):
+            raise ValueError(f"{cam}_is_pad must have shape {tuple(frames.shape[:2])}, got {tuple(is_pad.shape)}")
         current = {**batch, cam: frames[:, -1]}
         return current, (frames[:, :-1], is_pad[:, :-1].bool())
 
@@ -213,6 +222,10 @@ class TemporalFlowPolicy(PI05Policy):
         loss_mask = prefix_mask
         if (is_pad := batch.get("action_is_pad")) is not None:
             is_pad = torch.as_tensor(is_pad, dtype=torch.bool, device=action_losses.device)
+            if is_pad.shape != action_losses.shape[:2]:  # PI05Policy.forward's check
+                raise ValueError(
+                    f"action_is_pad must have shape {tuple(action_losses.shape[:2])}, got {tuple(is_pad.shape)}"
+                )
             loss_mask = is_pad if loss_mask is None else loss_mask | is_pad
         per_sample = _reduce_training_rtc_loss(action_losses, loss_mask, reduction="none")  # (B,)
         if loss_mask is None:
@@ -466,16 +479,27 @@ class TemporalFlowPolicy(PI05Policy):
 def _open_label_lookup(config: TemporalFlowConfig, dataset_meta):
     """Labels for training: the dataset's own label features, or the sidecar found in its root (looked up by the
     global frame index). None of them with lambda > 0 is a start-up error, never a NaN loss later."""
-    features = getattr(dataset_meta, "features", {}) or {}
-    if all(flow_key(rho) in features for rho in config.query_offsets):
-        # Materialized into the dataset (materialize_flow_labels -> add_features): they arrive in the batch. They are
-        # plain columns without the sidecar's manifest, so training cannot know which camera, embodiment or dataset
-        # state they were computed for, only that the keys exist (materialize_flow_labels checked the sidecar against
-        # the source dataset's fingerprint when it copied them; nothing checks the copy's camera).
-        return None
-    from .data.label_store import find_label_store
+    from .data.attach import LABEL_PROVENANCE, read_label_provenance
+    from .data.label_store import StaleLabelsError, find_label_store
 
+    features = getattr(dataset_meta, "features", {}) or {}
     root = getattr(dataset_meta, "root", None)
+    if all(flow_key(rho) in features for rho in config.query_offsets):
+        # Materialized into the dataset (materialize_flow_labels -> add_features): they arrive in the batch as plain
+        # columns. materialize_flow_labels checked the sidecar against the source dataset when it copied them and
+        # recorded their camera next to them; the camera is checked here as for a sidecar.
+        record = read_label_provenance(root) if root is not None else None
+        if record is None:
+            raise StaleLabelsError(
+                f"dataset {getattr(dataset_meta, 'repo_id', '?')} (root {root}) carries flow labels as features but "
+                f"records no camera for them ({LABEL_PROVENANCE} is missing), so training cannot check that they are "
+                f"for the history camera {config.history_camera!r}. Copy them with materialize_flow_labels, or train "
+                "on the source dataset's label sidecar"
+            )
+        _check_label_camera(record.get("camera_key"), record.get("embodiment"), f"{root}/{LABEL_PROVENANCE}", config,
+                            dataset_meta)
+        return None
+
     store = find_label_store(root) if root is not None else None
     if store is None:
         raise ValueError(
@@ -484,25 +508,27 @@ def _open_label_lookup(config: TemporalFlowConfig, dataset_meta):
             f"{flow_key(config.query_offsets[0])!r} features nor a label sidecar. Run `lerobot-temporalflow-label` "
             "on it, or set --policy.flow_loss_weight=0 (the '2Q w/o flow' ablation)."
         )
-    _check_label_camera(store, config, dataset_meta)
+    emb = store.manifest.get("embodiment") or {}
+    _check_label_camera(emb.get("camera_key") or (emb.get("config") or {}).get("camera_key"), emb.get("name"),
+                        f"{store.dir}/manifest.json", config, dataset_meta)
     return SidecarLabels(store, dataset_meta, config.query_offsets)
 
 
-def _check_label_camera(store, config: TemporalFlowConfig, dataset_meta) -> None:
-    """Labels describe the motion in one camera's view: refuse a sidecar made for another camera than the policy's
-    history camera. The manifest records the embodiment's `camera.key`, a dataset key; the history camera is a policy
-    key (after --rename_map), so the dataset key is renamed as make_policy renamed the features."""
+def _check_label_camera(labelled: str | None, embodiment: str | None, record: str, config: TemporalFlowConfig,
+                        dataset_meta) -> None:
+    """Labels describe the motion in one camera's view: refuse labels made for another camera than the policy's
+    history camera. ``record`` (a sidecar manifest or the provenance of copied labels) names the embodiment's
+    `camera.key`, a dataset key; the history camera is a policy key (after --rename_map), so the dataset key is
+    renamed as make_policy renamed the features."""
     from .data.label_store import StaleLabelsError
 
     camera = config.history_camera
     if camera is None:
         return
-    emb = store.manifest.get("embodiment") or {}
-    labelled = emb.get("camera_key") or (emb.get("config") or {}).get("camera_key")
-    if not labelled:  # every manifest the labeller wrote has it; without it nothing tells the camera
+    if not labelled:  # every record the labeller wrote has it; without it nothing tells the camera
         raise StaleLabelsError(
-            f"{store.dir}/manifest.json records no camera (embodiment.camera_key), so training cannot check that the "
-            f"labels are for the history camera {camera!r}; relabel with `lerobot-temporalflow-label --overwrite`"
+            f"{record} records no camera (embodiment.camera_key), so training cannot check that the labels are for "
+            f"the history camera {camera!r}; relabel with `lerobot-temporalflow-label --overwrite`"
         )
     dataset_keys = list(getattr(dataset_meta, "features", {}) or {})
     renamed = getattr(config, "_renamed_dataset_keys", None) or dataset_keys  # set by make_policy (rename_map)
@@ -516,8 +542,8 @@ def _check_label_camera(store, config: TemporalFlowConfig, dataset_meta) -> None
         return f"dataset key {ds_key!r}, renamed by --rename_map; " if ds_key != key else ""
 
     raise ValueError(
-        f"{store.dir}: the flow labels were made for camera {labelled_as!r} ({was(labelled_as, labelled)}embodiment "
-        f"{emb.get('name', '?')!r}, camera.key), but the policy's history camera is {camera!r} "
+        f"{record}: the flow labels were made for camera {labelled_as!r} ({was(labelled_as, labelled)}embodiment "
+        f"{embodiment or '?'!r}, camera.key), but the policy's history camera is {camera!r} "
         f"({was(camera, camera_in_dataset)}--policy.history_camera; unset, the first camera). Train with "
         f"--policy.history_camera={labelled_as}, or label {camera_in_dataset!r} (an embodiment with that camera.key, "
         f"--overwrite)."

@@ -29,5 +29,8 @@ def register() -> None:
     from .sim import fake_env, so101_env, so101_sweep  # noqa: F401
 
     dataset_hooks.install()
+    from . import eval_hooks
+
+    eval_hooks.install()  # lerobot-eval: the env's rate must be the rate the history was trained at
     video_backend.install_log_filter()  # LeRobot's torchcodec fallback warning: one line
     _registered = True

@@ -83,6 +83,11 @@ class TemporalPathway(nn.Module):
         self.decoders = nn.ModuleDict(
             {f"flow_{rho}": FlowDecoder(width, config.flow_decoder_hidden) for rho in config.query_offsets}
         )
+        if not config.trains_flow:
+            # lambda = 0 ("2Q w/o flow"): no loss reads the decoders, so training neither runs them nor holds their
+            # parameters as trainable (under DDP they would be unused parameters). They stay in the checkpoint, and
+            # the diagnostic still decodes with them (TemporalFlowPytorch.forward(decode_flow=True)).
+            self.decoders.requires_grad_(False)
 
     def groups(self) -> list[TokenGroup]:
         return [HISTORY_GROUP[i] for i in self.history_index] + [QUERY_GROUP[i] for i in self.query_index]
@@ -225,10 +230,11 @@ class TemporalFlowPytorch(PI05Pytorch):
 
     # Training ------------------------------------------------------------------------------------------------
     def forward(self, images, img_masks, tokens, masks, actions, noise, time, history: History | None = None,
-                prefix_mask: Tensor | None = None):
+                prefix_mask: Tensor | None = None, decode_flow: bool | None = None):
         """Returns (action losses (B, chunk, A) as pi05, {rho: predicted flow (B, N, 2)}).
 
-        prefix_mask (B, chunk): training-time RTC's clean action prefix, exactly as PI05Pytorch.forward."""
+        prefix_mask (B, chunk): training-time RTC's clean action prefix, exactly as PI05Pytorch.forward.
+        decode_flow: run the flow decoders; None: only when the objective has a flow term (config.trains_flow)."""
         x_t, u_t, time = make_flow_matching_inputs(
             actions, noise, time, convention=FlowConvention.NOISE_AT_ONE, prefix_mask=prefix_mask
         )
@@ -269,7 +275,8 @@ class TemporalFlowPytorch(PI05Pytorch):
         )
         suffix_out = suffix_out[:, -self.config.chunk_size :].to(torch.float32)
         v_t = self._apply_checkpoint(self.action_out_proj, suffix_out)
-        return F.mse_loss(u_t, v_t, reduction="none"), self.decode_flow(prefix_out, prefix_groups)
+        decode = self.config.trains_flow if decode_flow is None else decode_flow
+        return F.mse_loss(u_t, v_t, reduction="none"), self.decode_flow(prefix_out, prefix_groups) if decode else {}
 
     def decode_flow(self, prefix_out: Tensor, prefix_groups: Tensor) -> dict[int, Tensor]:
         """D_rho(V_rho, z_rho) on the final prefix states (eq. filmdecoder); training only."""

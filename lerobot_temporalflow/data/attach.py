@@ -5,13 +5,20 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import json
+
 import numpy as np
 import torch
 
 from lerobot_temporalflow.constants import flow_key, flow_label_features, flow_mask_key
 from lerobot_temporalflow.data.label_store import LabelStore, StaleLabelsError, find_label_store
 
-__all__ = ["FlowLabelDataset", "StaleLabelsError", "attach_flow_labels", "find_label_store", "materialize_flow_labels"]
+__all__ = ["FlowLabelDataset", "StaleLabelsError", "attach_flow_labels", "find_label_store", "materialize_flow_labels",
+           "read_label_provenance", "write_label_provenance"]
+
+# Labels copied into a dataset are plain columns: this file next to them says which camera (and embodiment) they were
+# computed for, as the sidecar's manifest does, so training can refuse labels of another camera.
+LABEL_PROVENANCE = "meta/temporal_flow_labels.json"
 
 
 class FlowLabelDataset(torch.utils.data.Dataset):
@@ -92,4 +99,24 @@ def materialize_flow_labels(dataset, output_dir, repo_id: str | None = None):
         spec = wrapped.label_features
         feats[flow_key(r)] = (np.asarray(arrays[f"flow_{r}"], dtype=np.float32), dict(spec[flow_key(r)]))
         feats[flow_mask_key(r)] = (np.asarray(arrays[f"mask_{r}"], dtype=np.float32), dict(spec[flow_mask_key(r)]))
-    return add_features(wrapped.dataset, feats, output_dir=output_dir, repo_id=repo_id)
+    out = add_features(wrapped.dataset, feats, output_dir=output_dir, repo_id=repo_id)
+    emb = wrapped.store.manifest.get("embodiment") or {}
+    write_label_provenance(out.root, emb.get("camera_key") or (emb.get("config") or {}).get("camera_key"),
+                           emb.get("name"), wrapped.intervals, source=str(wrapped.store.dir))
+    return out
+
+
+def write_label_provenance(root, camera_key: str, embodiment: str | None, intervals, source: str | None = None):
+    """Record, in a dataset that carries flow labels as features, the camera they were computed for."""
+    if not camera_key:
+        raise ValueError(f"labels for {root} need the camera they were computed for (embodiment camera.key)")
+    path = Path(root) / LABEL_PROVENANCE
+    path.write_text(json.dumps({"camera_key": camera_key, "embodiment": embodiment,
+                                "intervals": [int(r) for r in intervals], "source": source}, indent=1))
+    return path
+
+
+def read_label_provenance(root) -> dict | None:
+    """The record write_label_provenance left in a dataset, or None."""
+    path = Path(root) / LABEL_PROVENANCE
+    return json.loads(path.read_text()) if path.is_file() else None

@@ -18,6 +18,7 @@ from lerobot_temporalflow.flow.camera import Camera, check_intrinsics, check_rig
 from lerobot_temporalflow.flow.labels import LabelParams
 from lerobot_temporalflow.flow.policy_plane import IMAGE_OPS, ImageTransform
 from lerobot_temporalflow.flow.robot import RobotModel
+from lerobot_temporalflow.shipped_configs import ShippedConfigError, resolve_config
 
 ROBOT_SOURCES = ("urdf", "mjcf", "robosuite")
 # Every key each section of the YAML may hold; anything else is refused (a typo such as `image_op` must not be
@@ -72,9 +73,11 @@ class Embodiment:
     # --------------------------------------------------------------------------------------------------- loading
     @classmethod
     def load(cls, path) -> "Embodiment":
-        path = Path(path)
-        if not path.is_file():
-            raise EmbodimentError(f"embodiment file {path} does not exist")
+        """`path`: a file, or a shipped embodiment's file name (shipped_configs.resolve_config)."""
+        try:
+            path = resolve_config(path, "embodiments")
+        except ShippedConfigError as e:
+            raise EmbodimentError(str(e)) from None
         try:
             raw = yaml.safe_load(path.read_text())
         except yaml.YAMLError as e:
@@ -123,9 +126,10 @@ class Embodiment:
             raise EmbodimentError(f"{path}: expected a mapping at top level")
         known("", raw, TOP_FIELDS)
         robot = raw.get("robot")
+        if isinstance(robot, dict):  # a typo (`urdff`) is named before it reads as a missing source
+            known("robot", robot, tuple(f for fs in ROBOT_FIELDS.values() for f in fs))
         if not isinstance(robot, dict) or len(set(robot) & set(ROBOT_SOURCES)) != 1:
             raise err("robot", f"needs exactly one of {ROBOT_SOURCES}")
-        known("robot", robot, tuple(f for fs in ROBOT_FIELDS.values() for f in fs))
         source = next(s for s in ROBOT_SOURCES if s in robot)
         for k in robot:
             if k not in ROBOT_FIELDS[source]:

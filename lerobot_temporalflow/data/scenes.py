@@ -6,7 +6,7 @@ scene; the labeller then labels each episode with its scene's camera and base, i
     name: libero_panda_agentview_eef_scenes
     scenes:
       from_task: libero        # task text -> LIBERO task (hf-libero's BDDL files) -> its problem class
-      embodiments:             # scene -> embodiment file (relative to this file)
+      embodiments:             # scene -> embodiment file (relative to this file, else a shipped file's name)
         LIBERO_Tabletop_Manipulation: libero_panda_agentview_eef.yaml
         LIBERO_Floor_Manipulation: libero_panda_agentview_floor_eef.yaml
       tasks: {}                # optional: task text -> scene, for tasks the resolver does not know (checked first)
@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_temporalflow.data.embodiment import Embodiment, EmbodimentError
+from lerobot_temporalflow.shipped_configs import shipped_config, shipped_names
 
 SCENE_SET_TOP_FIELDS = ("name", "scenes", "notes")
 SCENES_FIELDS = ("from_task", "embodiments", "tasks")
@@ -108,8 +109,10 @@ class SceneSet(Embodiment):
             raise err("scenes.embodiments", "expected a mapping scene -> embodiment file")
         members = {}
         for scene, rel in files.items():
-            p = Path(str(rel)).expanduser()
-            p = p if p.is_absolute() else path.parent / p
+            q = Path(str(rel)).expanduser()
+            p = q if q.is_absolute() else path.parent / q
+            if not p.is_file() and len(q.parts) == 1 and q.name in shipped_names("embodiments"):
+                p = shipped_config(q.name)  # a user's scene set beside their data may name shipped members
             if not p.is_file():
                 raise err(f"scenes.embodiments.{scene}", f"embodiment file {p} does not exist")
             m = Embodiment.load(p)

@@ -59,6 +59,9 @@ def declare_history_features(cfg: ServerConfig) -> ServerConfig:
     policy_cfg = PreTrainedConfig.from_pretrained(
         cfg.model.repo_or_path, revision=cfg.model.revision, trust_remote_code=cfg.model.trust_remote_code
     )
+    if isinstance(policy_cfg, TemporalFlowConfig):
+        # LeRobot's admission holds the robot's --fps to execution.action_fps, so this covers the robot too
+        policy_cfg.check_control_rate(cfg.execution.action_fps, "the deployment (execution.action_fps)")
     if not isinstance(policy_cfg, TemporalFlowConfig) or not policy_cfg.uses_history:
         logger.info("Checkpoint type=%s history_mode=%s: serving the declared features unchanged",
                     policy_cfg.type, getattr(policy_cfg, "history_mode", None))

@@ -43,10 +43,10 @@ os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 import numpy as np
 
 from lerobot_temporalflow.data.label_store import atomic_directory
+from lerobot_temporalflow.shipped_configs import shipped_config
 from lerobot_temporalflow.sim.aloha_scripted import SCRIPTS
 
-REPO = Path(__file__).resolve().parents[2]
-EMBODIMENT = REPO / "configs" / "embodiments" / "aloha_top.yaml"
+EMBODIMENT = shipped_config("aloha_top.yaml")
 FPS = 50  # gym_aloha.constants.FPS (DT = 0.02 s); LeRobot's AlohaEnvConfig.fps
 DURATION = 400  # control steps per scripted demo: ACT's episode length, LeRobot's AlohaEnvConfig.episode_length
 WIDTH, HEIGHT = 640, 480  # gym-aloha's observation size (the public datasets' top camera)

@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_temporalflow.data.label_store import atomic_directory
+from lerobot_temporalflow.shipped_configs import shipped_config
 from lerobot_temporalflow.sim.libero import ensure_setup, task_bddl
 
 FPS = 20  # LIBERO's control_freq; lerobot's LiberoEnv config fps (must match robosuite's 20 Hz)
@@ -378,10 +379,10 @@ def record(root, tasks=tuple(TASK_PLANS), num_episodes: int = 5, seed: int = 0, 
 def embodiment_for(tasks) -> Path:
     """The embodiment file that labels a recording of `tasks`: the scene class's static-camera file when all tasks
     share one, else the per-frame-extrinsics variant (the recorder stores `labels.T_agentview_from_base`)."""
-    from lerobot_temporalflow.sim.libero import EMBODIMENT_DIR, scene_embodiment
+    from lerobot_temporalflow.sim.libero import scene_embodiment
 
     names = {scene_embodiment(*_parse_task(t)) for t in tasks}
-    return EMBODIMENT_DIR / (names.pop() if len(names) == 1 else "libero_panda_agentview_column.yaml")
+    return shipped_config(names.pop() if len(names) == 1 else "libero_panda_agentview_column.yaml")
 
 
 # ------------------------------------------------------------------------------------------------- CLI

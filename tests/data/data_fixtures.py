@@ -93,12 +93,16 @@ def forked_children(pid, comm_prefix=None) -> list[int]:
     return out
 
 
-def kill_first_child(proc, comm_prefix=None, deadline_s: float = 300) -> int | None:
+def kill_first_child(proc, comm_prefix=None, deadline_s: float = 300, mid_run: bool = False) -> int | None:
     """SIGKILL the first of forked_children(proc.pid, comm_prefix) to appear while `proc` runs; its pid, or None
-    after `deadline_s` (start-up alone takes minutes on a loaded 2-core machine)."""
+    after `deadline_s` (start-up alone takes minutes on a loaded 2-core machine). mid_run: only a child that has
+    forked children of its own (a datatrove task once its Manager runs), so the kill lands mid-work and those
+    grandchildren outlive it, holding its inherited pipes open."""
     deadline = time.time() + deadline_s
     while time.time() < deadline and proc.poll() is None:
         for kid in forked_children(proc.pid, comm_prefix=comm_prefix):
+            if mid_run and not forked_children(kid):
+                continue
             try:
                 os.kill(kid, signal.SIGKILL)
             except ProcessLookupError:

@@ -131,6 +131,34 @@ def test_cli_one_killed_task_stops_the_run_then_resumes(labelled_reference, data
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(480)
+def test_cli_task_killed_mid_run_with_one_worker_exits_2_naming_it(dataset_copy):
+    """--workers 1, kill -9 the running task once datatrove's Manager is up: the Manager (forked from the task)
+    keeps the task's sentinel pipe open, so waiting on the sentinel alone hung forever with the task a zombie."""
+    args = [str(LABEL_CLI), str(dataset_copy), str(LIBERO_YAML), "--tasks", "3", "--workers", "1", "--no-progress"]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    killed = kill_first_child(proc, comm_prefix=TASK_COMM, mid_run=True)
+    assert killed is not None, "no datatrove task process with children appeared"
+    try:
+        out, err = proc.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        for c in Path("/proc").glob("[0-9]*/comm"):  # this test's orphans: the task's Manager
+            if c.is_file() and c.read_text(errors="ignore").startswith(TASK_COMM):
+                os.kill(int(c.parent.name), signal.SIGKILL)
+        pytest.fail(f"the labeller hung after task pid {killed} was killed")
+    assert proc.returncode == 2, (out, err[-3000:])
+    line = [ln for ln in err.splitlines() if ln.startswith("lerobot-temporalflow-label: error: ")]
+    assert len(line) == 1 and "Traceback" not in err, err[-3000:]  # the rest of stderr is datatrove's own log
+    assert re.fullmatch(rf"lerobot-temporalflow-label: error: datatrove task ([0-2]) \(pid {killed}\) was killed by "
+                        rf"SIGKILL .* run the same command again to resume\. The task's log: .*task_0000\1\.log",
+                        line[0]), line[0]
+    assert not [p for p in Path("/proc").glob("[0-9]*/comm")  # no task, nor its Manager, outlived the run
+                if p.is_file() and p.read_text(errors="ignore").startswith(TASK_COMM)]
+
+
+@pytest.mark.slow
 def test_cli_ray_executor_writes_todays_sidecar(labelled_reference, dataset_copy):
     pytest.importorskip("ray")
     res = _cli(dataset_copy, LIBERO_YAML, "--executor", "ray", "--tasks", "2", "--cpus-per-task", "1", "--no-progress",

@@ -93,6 +93,9 @@ def _load_edited(tmp_path, edit):
          "key, width, height, K, fovy_deg, T_cam_from_base, extrinsics_key, image_ops"),
         (lambda r: r["robot"].update(visual_group=[1]), "robot.visual_group",
          "urdf, package_dirs, mjcf, base_body, visual_groups, robosuite"),
+        # a typo of the only source key used to read "needs exactly one of (urdf, mjcf, robosuite)", naming nothing
+        (lambda r: r.update(robot={"urdff": "arm.urdf"}), "robot.urdff",
+         "urdf, package_dirs, mjcf, base_body, visual_groups, robosuite"),
         (lambda r: r["robot"]["robosuite"].update(gripperr="PandaGripper"), "robot.robosuite.gripperr",
          "robot, gripper, idn"),
         (lambda r: r["joints"]["robot0_joint1"].update(sclae=2.0), "joints.robot0_joint1.sclae",

@@ -118,7 +118,7 @@ def test_history_positions_and_kv_do_not_depend_on_the_prompt(bundles):
     model = policy.model
     history = history_features(policy)
     kvs, positions = [], []
-    for task in ("push", "push the square to the far corner of the table, slowly"):
+    for task in ("push", "push the square"):  # both fit the budget with any 6-dim state (64 tokens)
         images, img_masks, tokens, masks = model_inputs(policy, pre, task=task)
         with torch.no_grad():
             _, kv, pads, groups = model.encode_prefix(images, img_masks, tokens, masks, history)

@@ -35,6 +35,42 @@ def test_lerobot_eval_completes_with_the_async_cache(tiny_checkpoint, tmp_path):
         "(VLM K/V) by the worker)" in log, log[-3000:]
 
 
+@pytest.mark.slow
+def test_lerobot_eval_refuses_another_control_rate_and_history_fps_overrides(tiny_checkpoint, tiny_dataset, tmp_path):
+    """History offsets count control ticks: a policy trained on the 10 fps dataset evaluated at 20 Hz would read
+    t-15 0.75 s back instead of 1.5 s. The checkpoint records the rate; a dataset whose frames are ticks of another
+    rate than its fps metadata trains with --policy.history_fps, and then that rate passes."""
+    from tests.policy.tiny import make_policy_and_processors
+
+    assert json.loads((tiny_checkpoint / "config.json").read_text())["history_fps"] == 10.0
+    exe = Path(sys.executable).parent / "lerobot-eval"
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
+
+    def evaluate(ckpt, name):
+        cmd = [str(exe), f"--policy.path={ckpt}", "--env.type=temporalflow_toy", "--env.fps=20",
+               "--env.episode_length=4", "--eval.n_episodes=1", "--eval.batch_size=1", "--eval.use_async_envs=false",
+               "--policy.device=cpu", f"--output_dir={tmp_path / name}"]
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path)
+
+    refused = evaluate(tiny_checkpoint, "refused")
+    out = refused.stdout + refused.stderr
+    assert refused.returncode != 0
+    assert ("--env.type=temporalflow_toy (env fps) runs at 20 Hz but this policy's history was trained at 10 Hz"
+            in out), out[-3000:]
+    assert not (tmp_path / "refused" / "eval_info.json").exists()
+
+    policy, pre, post = make_policy_and_processors(tiny_dataset.meta, history_fps=20)  # make_policy(ds_meta), as train
+    assert policy.config.history_fps == 20
+    ckpt = tmp_path / "override" / "pretrained_model"
+    policy.save_pretrained(ckpt)
+    pre.save_pretrained(ckpt)
+    post.save_pretrained(ckpt)
+    policy.close()
+    passed = evaluate(ckpt, "passed")
+    assert passed.returncode == 0, (passed.stdout + passed.stderr)[-3000:]
+    assert json.loads((tmp_path / "passed" / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
+
+
 def test_rtc_refuses_a_history_policy_and_accepts_pi05_mode(tiny_checkpoint, tiny_dataset):
     """LeRobot 0.7's RTC engine keeps only the latest capture (lerobot/inference/rtc.py, notify_observation:
     ``self._obs_holder["obs"] = owned``) and reads it when a chunk is due, so the ticks in between never reach the

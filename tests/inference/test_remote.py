@@ -72,9 +72,11 @@ def free_port() -> int:
 
 
 def save_checkpoint(ds_meta, path: Path, **overrides) -> Path:
-    """A tiny checkpoint trained on the toy robot's joint names (SimRobot's), with deterministic chunks."""
+    """A tiny checkpoint trained on the toy robot's joint names (SimRobot's), with deterministic chunks; its history
+    counts ticks of the served rate (the tiny dataset's frames taken as FPS ticks, --policy.history_fps)."""
     from tests.policy.tiny import make_policy_and_processors
 
+    overrides = {"history_fps": FPS, **overrides}
     policy, pre, post = make_policy_and_processors(ds_meta, inference_noise_seed=1234, **overrides)
     policy.config.action_feature_names = list(ACTION_NAMES)
     policy.save_pretrained(path)
@@ -306,6 +308,12 @@ def test_server_config_defaults_to_localhost_and_declares_history(seeded_checkpo
     none_ckpt = save_checkpoint(tiny_dataset.meta, tmp_path / "none", history_mode="none")
     plain = replace(as_server_config(cfg), model=replace(cfg.model, repo_or_path=str(none_ckpt)))
     assert declare_history_features(plain).features == plain.features  # history_mode=none: unchanged
+
+    # the checkpoint's history was trained at the dataset's 10 fps: a deployment at another rate is refused
+    other_rate = replace(as_server_config(cfg), execution=replace(cfg.execution, action_fps=2 * FPS))
+    with pytest.raises(ValueError, match=rf"execution.action_fps\) runs at {2 * FPS} Hz but this policy's history "
+                                         rf"was trained at {FPS} Hz"):
+        declare_history_features(other_rate)
 
 
 def test_inference_type_is_registered_and_the_rollout_hook_dispatches_on_it(monkeypatch):

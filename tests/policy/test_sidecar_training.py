@@ -125,3 +125,25 @@ def test_manifest_without_camera_key_is_refused(labelled_root, tmp_path):
     p.write_text(json.dumps(m))
     with pytest.raises(StaleLabelsError, match=r"manifest.json records no camera \(embodiment.camera_key\)"):
         make_policy_and_processors(_dataset(root).meta, history_camera=LABELLED)
+
+
+@pytest.mark.slow
+def test_labels_copied_into_the_dataset_keep_their_camera_and_it_is_checked(two_camera_root, tmp_path):
+    """materialize_flow_labels copies the labels as features and records their camera next to them; training on the
+    copy checks it as it checks a sidecar's, and a copy without the record is refused."""
+    from lerobot_temporalflow.data import materialize_flow_labels
+    from lerobot_temporalflow.data.attach import LABEL_PROVENANCE, read_label_provenance
+    from lerobot_temporalflow.data.label_store import StaleLabelsError
+
+    out = materialize_flow_labels(_dataset(two_camera_root), tmp_path / "copied", "local/copied")
+    assert read_label_provenance(out.root)["camera_key"] == LABELLED
+    meta = _dataset(out.root).meta
+    policy, _, _ = make_policy_and_processors(meta, history_camera=LABELLED)
+    assert policy.label_lookup is None  # the labels arrive in the batch
+    with pytest.raises(ValueError, match=rf"{LABEL_PROVENANCE}: the flow labels were made for camera '{LABELLED}' "
+                                         rf".*history camera is '{OTHER}'"):
+        make_policy_and_processors(meta, history_camera=OTHER)
+    (out.root / LABEL_PROVENANCE).unlink()
+    with pytest.raises(StaleLabelsError, match=rf"carries flow labels as features but records no camera for them "
+                                               rf"\({LABEL_PROVENANCE} is missing\)"):
+        make_policy_and_processors(_dataset(out.root).meta, history_camera=LABELLED)

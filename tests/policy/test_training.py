@@ -54,6 +54,7 @@ def test_lerobot_train_cli_runs_temporalflow(tiny_dataset, tmp_path):
     ckpt = out_dir / "checkpoints" / "000003" / "pretrained_model"
     cfg = json.loads((ckpt / "config.json").read_text())
     assert cfg["type"] == "temporalflow" and cfg["history_camera"] == "observation.images.head"
+    assert cfg["history_fps"] == 10.0  # the dataset's fps: the rate the history offsets count ticks at
     assert (ckpt / "model.safetensors").exists() and (ckpt / "policy_preprocessor.json").exists()
     assert "flow_loss" in res.stdout + res.stderr or "loss" in res.stdout + res.stderr
 

@@ -59,6 +59,10 @@ def make_dataset(root, episodes=2, length=24, with_labels=True, image_hw=(60, 80
             ds.add_frame(frame)
         ds.save_episode()
     ds.finalize()
+    if with_labels:  # what materialize_flow_labels records next to copied labels: the camera they were made for
+        from lerobot_temporalflow.data.attach import write_label_provenance
+
+        write_label_provenance(root, HEAD, "synthetic", (8, 15))
     return ds
 
 
