@@ -345,10 +345,11 @@ class TemporalFlowPytorch(PI05Pytorch):
             raise ValueError(
                 f"history frame index {index} out of range for offsets {self.config.history_frame_offsets}"
             )
-        dtype = self._backbone_dtype()
         bsize, n_patch = features.shape[:2]
+        # In the features' dtype, as embed_temporal_prefix adds them (TemporalTokens.history_tokens): pi05's prefix
+        # embeddings keep SigLIP's output dtype, so casting here first (bf16) would round differently.
         tokens = self.temporal.tokens.frame_tokens(
-            features.to(dtype), index, torch.zeros(bsize, dtype=torch.bool, device=features.device)
+            features, index, torch.zeros(bsize, dtype=torch.bool, device=features.device)
         )  # (B, N, D)
         group = self.temporal.groups()[index]
         groups = torch.full((n_patch,), int(group), device=features.device)

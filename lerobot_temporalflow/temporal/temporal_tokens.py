@@ -23,14 +23,16 @@ class TemporalTokens(nn.Module):
         self.queries = (nn.Parameter(torch.randn(num_queries, width) * init_std) if num_queries else None)
 
     def history_tokens(self, features: torch.Tensor, is_pad: torch.Tensor) -> torch.Tensor:
-        """features (B, H, N, D) embedded history frames in prefix order; is_pad (B, H) bool -> (B, H, N, D)."""
-        embed = self.frame_embed[None] + is_pad[..., None].to(features.dtype) * self.invalid_embed[None]  # (B, H, D)
-        return features + embed[:, :, None, :].to(features.dtype)
+        """features (B, H, N, D) embedded history frames in prefix order; is_pad (B, H) bool -> (B, H, N, D).
+
+        Frame by frame through ``frame_tokens``: the full pass and the background pass (one frame at a time) run the
+        very same computation, in the features' own dtype, so their tokens are equal bit for bit in any precision."""
+        return torch.stack([self.frame_tokens(features[:, i], i, is_pad[:, i]) for i in range(features.shape[1])], 1)
 
     def frame_tokens(self, features: torch.Tensor, index: int, is_pad: torch.Tensor) -> torch.Tensor:
         """One history frame in its role: features (B, N, D) of frame ``index`` (prefix order), is_pad (B,) bool
-        -> (B, N, D); equal to ``history_tokens(...)[:, index]`` (the background pass embeds one frame at a time)."""
-        embed = self.frame_embed[index] + is_pad[:, None].to(features.dtype) * self.invalid_embed[index]  # (B, D)
+        -> (B, N, D), in the features' dtype."""
+        embed = self.frame_embed[index] + is_pad[:, None].to(self.frame_embed.dtype) * self.invalid_embed[index]  # (B, D)
         return features + embed[:, None, :].to(features.dtype)
 
     def query_tokens(self, batch_size: int, dtype: torch.dtype) -> torch.Tensor:

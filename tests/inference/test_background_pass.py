@@ -81,6 +81,48 @@ def test_background_pass_replans_equal_the_full_prefix_pass(bundles, mode, n_act
     assert not torch.equal(fast[reset_at:], fast[reset_at:].roll(1, 0))  # actions move: the comparison is not vacuous
 
 
+# bf16: the background pass embeds a frame exactly as the full pass (TemporalTokens.frame_tokens in SigLIP's output
+# dtype), so each history frame's K/V equal the full pass's bit for bit; what remains between the two rollouts is
+# bf16 attention summed over the columns in another order (max 3e-4 on actions of magnitude ~1 here; 1.1e-3 when the
+# background pass rounded the frame embedding to bf16 first).
+TOL_BF16 = 1e-3
+
+
+@pytest.fixture(scope="module")
+def bf16_bundle(tiny_dataset):
+    policy, pre, post = make_policy_and_processors(tiny_dataset.meta, history_mode="queries", dtype=torch.bfloat16)
+    yield policy, pre, post
+    policy.close()
+
+
+def test_bf16_history_kv_equal_the_full_pass_bit_for_bit(bf16_bundle):
+    policy, pre, _ = bf16_bundle
+    model = policy.model
+    assert model._backbone_dtype() == torch.bfloat16
+    images, img_masks, tokens, masks = model_inputs(policy, pre)
+    history = history_features(policy)
+    with torch.no_grad():
+        _, full_kv, _, groups = model.encode_prefix(images, img_masks, tokens, masks, history)
+        prepared = [model.prepare_history_frame(history.features[:, h], h) for h in range(history.features.shape[1])]
+    n_std = int(((groups == int(TokenGroup.IMAGE)) | (groups == int(TokenGroup.LANGUAGE))).sum())
+    n = model.history_tokens_per_frame
+    for h, frame in enumerate(prepared):
+        cols = slice(n_std + h * n, n_std + (h + 1) * n)
+        for (k_full, v_full, _), (k, v, _) in zip(full_kv, frame.layers, strict=True):
+            assert k.dtype == torch.bfloat16
+            assert torch.equal(k, k_full[:, :, cols]) and torch.equal(v, v_full[:, :, cols])
+
+
+def test_bf16_background_pass_rollout_equals_the_full_pass_to_bf16_summation_order(bf16_bundle):
+    policy, pre, _ = bf16_bundle
+    fast, (prepared, on_critical_path, _, replans) = run_rollout(policy, pre, "async", 16, 60, 30)
+    full, (_, _, _, replans_naive) = run_rollout(policy, pre, "naive", 16, 60, 30)
+    assert prepared > 0 and on_critical_path == 0 and replans == replans_naive
+    diff = (fast.float() - full.float()).abs().max().item()
+    assert diff <= TOL_BF16, diff
+    assert not torch.equal(fast[30:], fast[30:].roll(1, 0))
+
+
 @pytest.mark.parametrize("mode", MODES)
 def test_queries_final_states_and_history_kv_equal_the_full_pass(bundles, mode):
     policy, pre, _ = bundles[mode]

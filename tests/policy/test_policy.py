@@ -54,6 +54,37 @@ def test_flow_loss_weight_zero_trains_without_labels(tmp_path):
     assert torch.isfinite(loss) and "flow_loss" not in info
 
 
+def test_flow_loss_weight_zero_neither_runs_nor_trains_the_decoders(tiny_dataset):
+    """lambda = 0: no loss reads D8/D15, so they do not run and hold no trainable parameter (under DDP they would sit
+    unused); the diagnostic still decodes with them (decode_flow=True)."""
+    from lerobot_temporalflow.diagnostics import evaluate_batch, matched_noise_time
+
+    policy, pre, _ = make_policy_and_processors(tiny_dataset.meta, flow_loss_weight=0.0)
+    decoders = list(policy.model.temporal.decoders.parameters())
+    assert decoders and not any(p.requires_grad for p in decoders)
+    assert all(p.requires_grad for p in policy.model.temporal.tokens.parameters())
+    batch = pre(training_batch(tiny_dataset, policy.config))
+    loss, info = policy.forward(batch)
+    loss.backward()
+    assert "flow_loss" not in info and all(p.grad is None for p in decoders)
+    assert policy.model.temporal.tokens.queries.grad is not None
+    noise, time = matched_noise_time(policy.model, [0, 1, 2, 3], 0, (16, policy.config.max_action_dim), "cpu")
+    _, preds, _ = evaluate_batch(policy, batch, noise, time)
+    assert sorted(preds) == [8, 15] and preds[8].shape == (4, 256, 2)
+    trained, _, _ = make_policy_and_processors(tiny_dataset.meta, flow_loss_weight=1.0)
+    assert all(p.requires_grad for p in trained.model.temporal.decoders.parameters())
+
+
+def test_history_batch_without_is_pad_and_a_wrong_action_is_pad_are_errors(policy_bundle):
+    policy, _, _, batch = policy_bundle
+    without = {k: v for k, v in batch.items() if k != f"{HEAD}_is_pad"}
+    with pytest.raises(KeyError, match=rf"needs {HEAD}_is_pad \(B, 3\) bool"):
+        policy.forward(without)
+    wrong = dict(batch, action_is_pad=batch["action_is_pad"][:, :8])
+    with pytest.raises(ValueError, match=r"action_is_pad must have shape \(4, 16\), got \(4, 8\)"):
+        policy.forward(wrong)
+
+
 def test_flow_loss_without_labels_is_a_startup_error(tmp_path):
     ds = make_dataset(tmp_path / "nolabels", episodes=1, length=20, with_labels=False)
     with pytest.raises(ValueError, match="needs temporal-flow labels"):
