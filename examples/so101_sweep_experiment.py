@@ -2,6 +2,7 @@
 
     python examples/so101_sweep_experiment.py --out outputs/sweep            # record, label, every row x seed, table
     python examples/so101_sweep_experiment.py --out outputs/sweep --table    # the table of what has finished
+    python examples/so101_sweep_experiment.py --out outputs/sweep --picture docs/history_task_ambiguous.png
 
 On the sweep task (lerobot_temporalflow/sim/so101_sweep.py) most frames have a twin with the same image and
 joint-position state whose action chunk goes the other way; the direction is only in the robot's motion. Every row
@@ -47,12 +48,14 @@ from lerobot_temporalflow.sim.cli_runs import VENV_BIN, run_logged, tiny_train_a
 from lerobot_temporalflow.sim.so101_runs import history_flags  # noqa: E402
 
 # name -> (history_mode, flow_loss_weight or None, MEM (frames, stride) or None)
+# In the order they train: the comparison the experiment is about (pi0.5, lambda = 1, lambda = 0) first, so a
+# partial table already answers it.
 ROWS = {
     "pi05": ("none", None, None),
+    "queries_l1": ("queries", 1.0, None),
+    "queries_l0": ("queries", 0.0, None),
     "multi_frame": ("multi_frame", None, None),
     "mem": ("mem", None, (3, 8)),
-    "queries_l0": ("queries", 0.0, None),
-    "queries_l1": ("queries", 1.0, None),
     "queries_l10": ("queries", 10.0, None),
 }
 SINGLE_FRAME_ROWS = ("pi05",)
@@ -242,6 +245,81 @@ def table(root: Path) -> str:
     return "\n".join(lines)
 
 
+# ------------------------------------------------------------------------------------------------ picture
+def picture(root: Path, out_png: Path, rows=("pi05", "queries_l1"), seed: int = 0, pose: int = 10) -> Path:
+    """One ambiguous moment of the held-out set: the twin frames at pose index ``pose`` going right and going left
+    (same image, same state), their t-15 / t-8 history, the queries model's predicted 8-step flow on t-8, and both
+    models' pan chunks (normalized) against the recorded one."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import torch
+    from lerobot.utils.constants import ACTION
+
+    from lerobot_temporalflow.diagnostics import evaluate_batch, load, matched_noise_time
+    from lerobot_temporalflow.flow.policy_plane import ImageTransform, transform_image
+    from lerobot_temporalflow.viz.flow_field import draw_flow_field
+
+    heldout = root / "data" / "heldout"
+    models = {row: load(root / "runs" / row / f"seed{seed}" / "train" / "checkpoints" / "last" / "pretrained_model",
+                        heldout) for row in rows}
+    hist_row = next(r for r in rows if models[r][0].config.uses_history)
+    policy_h, _, ds_h, labels, _ = models[hist_row]
+    policy_h.label_lookup = labels  # the sidecar: the picture draws the prediction on the label's valid patches
+    cam = policy_h.config.history_camera
+    hf = ds_h.hf_dataset.with_format("numpy")
+    episode = np.asarray(hf["episode_index"]).reshape(-1)
+    frame = np.asarray(hf["frame_index"]).reshape(-1)
+    k = np.asarray(hf["labels.pose_index"]).reshape(-1)
+    direction = np.asarray(hf["labels.direction"]).reshape(-1)
+    ok = (episode == episode[0]) & (k == pose) & (frame >= 15)
+    twins = [int(np.flatnonzero(ok & (direction == d))[0]) for d in (1, -1)]
+
+    def plane(img):  # (C, H, W) in [0, 1] -> (224, 224, 3) uint8 on the policy plane
+        p = transform_image(img[None].float(), ImageTransform(()))[0]
+        return (p.clamp(0, 1) * 255).to(torch.uint8).permute(1, 2, 0).numpy()
+
+    fig, axes = plt.subplots(2, 4, figsize=(16, 8))
+    for r, i in enumerate(twins):
+        chunks = {}
+        noise, time = matched_noise_time(policy_h.model, [i], seed, (policy_h.config.chunk_size,
+                                                                     policy_h.config.max_action_dim), "cpu")
+        for row, (policy, pre, ds, _, _) in models.items():
+            batch = pre(torch.utils.data.default_collate([ds[i]]))
+            with torch.no_grad():
+                chunks[row] = policy._predict_chunk(batch, noise=noise)[0, :, 0].numpy()
+                if row == hist_row:
+                    _, flows, history = evaluate_batch(policy, batch, noise, time)
+                    _, valid = policy._flow_target(batch, 8, history)  # (1, 256) label mask
+                    truth = batch[ACTION][0, :, 0].numpy()
+        raw = ds_h[i][cam]  # (3, C, H, W): t-15, t-8, t
+        axes[r, 0].imshow(plane(raw[0]))
+        axes[r, 0].set_title(f"frame {frame[i]}: t-15")
+        flow8 = flows[8][0].reshape(16, 16, 2).numpy()  # (256, 2) -> (16, 16, 2)
+        mask = valid[0].reshape(16, 16).numpy()  # (256,) -> (16, 16): the robot's patches
+        axes[r, 1].imshow(draw_flow_field(plane(raw[1]), flow8, mask, upscale=1, gain=2.0))
+        axes[r, 1].set_title(f"t-8, {hist_row} predicted flow t-8 -> t (x2)")
+        axes[r, 2].imshow(plane(raw[2]))
+        axes[r, 2].set_title(f"t (going {'right' if direction[i] > 0 else 'left'}, pose {pose})")
+        ax = axes[r, 3]
+        ax.plot(truth, "k-", lw=2, label="recorded")
+        for row, c in chunks.items():
+            ax.plot(c, "--" if row == hist_row else ":", lw=2, label=row)
+        ax.set_xlabel("chunk step")
+        ax.set_ylabel("shoulder pan (normalized)")
+        ax.legend()
+        for a in axes[r, :3]:
+            a.axis("off")
+    same = np.array_equal(np.asarray(ds_h[twins[0]][cam][2]), np.asarray(ds_h[twins[1]][cam][2]))
+    fig.suptitle(f"Held-out twins: current frames {'identical' if same else 'DIFFERENT'}, same state; "
+                 f"seed {seed} models")
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=80)
+    return out_png
+
+
 # ------------------------------------------------------------------------------------------------ main
 def prepare_data(root: Path, a) -> None:
     from lerobot_temporalflow.sim.so101_sweep import label_sweep_dataset, record_sweep_dataset, single_frame_bound
@@ -288,10 +366,15 @@ def main(argv=None):
     p.add_argument("--nice", type=int, default=10)
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--table", action="store_true", help="print the table of finished row-seeds and stop")
+    p.add_argument("--picture", type=Path, default=None,
+                   help="draw one ambiguous moment with the seed-0 pi05 and queries_l1 models to this PNG and stop")
     a = p.parse_args(argv)
     root = a.out.resolve()
     if a.table:
         print(table(root))
+        return None
+    if a.picture:
+        print(picture(root, a.picture))
         return None
     prepare_data(root, a)
     order = [(row, seed) for seed in range(a.seeds) for row in a.rows]  # every row's seed 0 first

@@ -10,7 +10,8 @@ On a (held-out) labelled dataset, for the same frames and the same flow-matching
   clamps to that frame and sets ``_is_pad``), swapped (the past frames in reverse order: t-15 <-> t-8), and taken
   from another episode at the same phase; mean +- 95 % interval and the paired relative change against correct;
 - flow quality: end-point error of D8/D15 against the labels on valid patches, in pixels of the 224 policy plane,
-  next to the zero-flow and mean-flow baselines;
+  next to the zero-flow and mean-flow baselines (on a dataset without labels for the checkpoint's queries: one line
+  saying the section was skipped and why, and "flow": {"skipped": why} in diagnostics.json);
 - a PNG of predicted vs label flow fields on sampled frames (viz.flow_field.draw_flow_comparison).
 Prints a table, writes diagnostics.json and flow_fields.png. Errors end with one line on stderr and exit status 2.
 """
@@ -227,9 +228,13 @@ def load(checkpoint, dataset_root, device: str = "cpu"):
 
 def diagnose(checkpoint, dataset_root, *, out_dir=None, max_frames: int = 128, batch_size: int = 8, seed: int = 0,
              pictures: int = 4, device: str = "cpu") -> dict:
-    """Run the diagnostics (module docstring); returns what diagnostics.json holds."""
+    """Run the diagnostics (module docstring); returns what diagnostics.json holds. Without labels for the
+    checkpoint's queries the flow section is {"skipped": why}."""
     from lerobot.utils.constants import ACTION
 
+    for name, v in (("--max-frames", max_frames), ("--batch-size", batch_size)):
+        if v < 1:
+            raise ValueError(f"{name} {v}: must be >= 1")
     policy, pre, ds, labels, has_labels = load(checkpoint, dataset_root, device)
     cfg = policy.config
     policy.label_lookup = labels  # _flow_target reads label features from the batch, else this sidecar lookup
@@ -292,6 +297,9 @@ def diagnose(checkpoint, dataset_root, *, out_dir=None, max_frames: int = 128, b
             "epe_px": mean_ci(pick(epe[rho]["model"])), "zero_flow_epe_px": mean_ci(pick(epe[rho]["zero"])),
             "mean_flow_epe_px": mean_ci(e_mean[valid]), "mean_flow_px": (mean_flow * POLICY_IMAGE_SIZE).tolist(),
         }
+    if cfg.query_offsets and not has_labels:
+        report["flow"] = {"skipped": f"no flow labels found for the checkpoint's queries {tuple(cfg.query_offsets)} "
+                                     f"at {report['dataset_root']} (neither label features nor a label sidecar)"}
     if out_dir is not None:
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -342,7 +350,9 @@ def format_report(report: dict) -> str:
         rel = r.get("relative_change")
         vs = "" if rel is None else f"{100 * rel['rel']:+.3f} % ± {100 * rel['ci95']:.3f}"
         lines.append(f"| {c} | {r['mean']:.4f} ± {r['ci95']:.4f} | {vs} |")
-    if report["flow"]:
+    if "skipped" in report["flow"]:
+        lines += ["", f"flow section skipped: {report['flow']['skipped']}"]
+    elif report["flow"]:
         lines += ["", "| interval | valid frames | EPE px (model) | zero flow | mean flow |", "|---|---|---|---|---|"]
         for rho, f in report["flow"].items():
             if not f.get("valid_frames"):
@@ -360,7 +370,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", required=True, help="a temporalflow pretrained_model directory")
     p.add_argument("--dataset-root", required=True, help="LeRobotDataset root (held-out episodes), labelled for EPE")
     p.add_argument("--out", default=None, help="folder for diagnostics.json and flow_fields.png (default: none)")
-    p.add_argument("--max-frames", type=int, default=128, help="frames evaluated, spread evenly over the dataset")
+    p.add_argument("--max-frames", type=int, default=128,
+                   help="frames evaluated (>= 1), spread evenly over the dataset")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--seed", type=int, default=0, help="seeds the matched noise/time draw of every frame")
     p.add_argument("--pictures", type=int, default=4, help="frames in flow_fields.png (0: none)")
@@ -369,11 +380,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    from .data.label_store import StaleLabelsError
+
     a = build_parser().parse_args(argv)
     try:
         report = diagnose(a.checkpoint, a.dataset_root, out_dir=a.out, max_frames=a.max_frames,
                           batch_size=a.batch_size, seed=a.seed, pictures=a.pictures, device=a.device)
-    except (FileNotFoundError, ValueError, KeyError) as e:
+    except (FileNotFoundError, ValueError, KeyError, StaleLabelsError) as e:
         print(f"lerobot-temporalflow-diagnose: {e}", file=sys.stderr)
         return 2
     print(format_report(report))

@@ -2,6 +2,7 @@
 
     lerobot-temporalflow-check DATASET EMBODIMENT [--episodes 0 3] [--frames 4] [--out DIR] [--video]
     lerobot-temporalflow-check DATASET EMBODIMENT --refine [--fit-intrinsics]   # writes EMBODIMENT stem + _refined.yaml
+    lerobot-temporalflow-check DATASET EMBODIMENT --refine --out DIR             # ... into DIR instead
 
 It renders the robot (silhouette + outline) over sampled recorded frames of the labels' camera on the policy plane
 and writes a picture grid (and with --video one MP4 per episode), then prints an alignment score that needs no
@@ -16,7 +17,8 @@ score = mean over frames of (motion + edges) / 2, in [0, 1]. Below ALIGNMENT_WAR
 A simulated recording that carries the simulator's own robot masks (meta/sim_robot_masks, data/sim_masks.py) also
 gets the IoU of the rendered silhouette with them, and a warning below SIM_IOU_WARNING.
 --refine maximises the score over the camera extrinsics (6-DoF; with --fit-intrinsics also fx, fy) from the YAML's
-guess (Nelder-Mead, coarse-to-fine blur) and writes the corrected YAML next to the original, never over it.
+guess (Nelder-Mead, coarse-to-fine blur) and writes the corrected YAML next to the original (under --out when given:
+a shipped file's folder is left alone), never over it.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-# Measured in simulation (data/LABELLING.md, "Checking a calibration"): the true calibration scores 0.5-0.7 on
+# Measured in simulation (docs/labelling.md §6, checking a calibration): the true calibration scores 0.5-0.7 on
 # SO-101 and LIBERO; a 3 cm / 3 degree error already costs ~0.1-0.2; an unrelated pose scores < 0.3.
 ALIGNMENT_WARNING = 0.4
 # Simulated recordings carry the simulator's robot masks (data/sim_masks.py): the shipped sim calibrations reach
@@ -89,6 +91,9 @@ def camera_with(emb, T: np.ndarray, K: np.ndarray | None = None, size: int | Non
 def load_samples(root, emb, episodes=None, frames: int = 4, gap: int = 8) -> list[Sample]:
     """`frames` evenly spaced frames t >= gap of each chosen episode (default: up to 4 episodes spread over the
     dataset), decoded through LeRobotDataset and mapped onto the check plane with pi05's resize-with-pad."""
+    for name, v in (("--frames", frames), ("--gap", gap)):  # --frames 0 sampled nothing, then blamed the episodes
+        if v < 1:
+            raise ValueError(f"{name} {v}: must be >= 1")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_temporalflow.data.label_store import read_columns, read_info
@@ -267,11 +272,23 @@ def refine(scorer: Scorer, T0: np.ndarray, K0: np.ndarray, fit_intrinsics: bool 
     return T, K, scorer.score(camera_with(scorer.emb, T, K))
 
 
-def write_refined_yaml(emb, T: np.ndarray, K: np.ndarray | None, score_before: float, score_after: float) -> Path:
-    """<stem>_refined.yaml next to the embodiment file: the same content with the fitted camera."""
+def write_refined_yaml(emb, T: np.ndarray, K: np.ndarray | None, score_before: float, score_after: float,
+                       out_dir: Path | None = None) -> Path:
+    """<stem>_refined.yaml in `out_dir` (default: next to the embodiment file): the same content with the fitted
+    camera. Written elsewhere, its relative robot paths are made absolute (as Embodiment.resolve_path reads them)."""
     import yaml
 
     raw = dict(emb.raw)
+    folder = emb.path.parent if out_dir is None else Path(out_dir)
+    if folder.resolve() != emb.path.parent.resolve() and isinstance(raw.get("robot"), dict):
+        robot = dict(raw["robot"])
+        for k in ("urdf", "mjcf"):
+            if isinstance(robot.get(k), str) and not robot[k].startswith("pkg://"):
+                robot[k] = str(emb.resolve_path(robot[k]).resolve())
+        if isinstance(robot.get("package_dirs"), dict):
+            robot["package_dirs"] = {n: v if str(v).startswith("pkg://") else str(emb.resolve_path(v).resolve())
+                                     for n, v in robot["package_dirs"].items()}
+        raw["robot"] = robot
     cam = dict(raw["camera"])
     cam["T_cam_from_base"] = [[float(v) for v in row] for row in T]
     if K is not None:
@@ -279,9 +296,10 @@ def write_refined_yaml(emb, T: np.ndarray, K: np.ndarray | None, score_before: f
         cam["K"] = [[float(v) for v in row] for row in K]
     raw["camera"] = cam
     raw["name"] = f"{raw.get('name', emb.path.stem)}_refined"
-    out = emb.path.with_name(f"{emb.path.stem}_refined.yaml")
+    out = folder / f"{emb.path.stem}_refined.yaml"
     if out.resolve() == emb.path.resolve():
         raise ValueError(f"refusing to write over {emb.path}")
+    folder.mkdir(parents=True, exist_ok=True)
     head = (f"# Written by lerobot-temporalflow-check --refine from {emb.path.name}: the camera fitted to the "
             f"recorded frames\n# (alignment score {score_before:.3f} -> {score_after:.3f}). Look at the picture "
             f"before labelling with it.\n")
@@ -419,7 +437,8 @@ def check(dataset, embodiment_yaml, *, episodes=None, frames: int = 4, gap: int 
     cam = camera_with(emb, emb.T_cam_from_base)
     motion, edges = scorer.terms(cam)
     score = scorer.score(cam)
-    out = Path(out) if out else root / "temporal_flow_check"
+    given_out = Path(out) if out else None  # --refine writes its YAML there only when asked to
+    out = given_out or root / "temporal_flow_check"
     sils = scorer.silhouettes(cam)
     sim_masks = simulator_masks(root, emb, samples, scorer.size)  # read and mapped once, for the file and --refine
     tiles = [overlay(s, a) for s, (a, _) in zip(samples, sils)]
@@ -429,7 +448,7 @@ def check(dataset, embodiment_yaml, *, episodes=None, frames: int = 4, gap: int 
                       sim_iou=None if sim_masks is None else simulator_iou(sim_masks, sils))
     if do_refine:
         T, K, after = refine(scorer, emb.T_cam_from_base, emb.K, fit_intrinsics)
-        res.refined_yaml = write_refined_yaml(emb, T, K if fit_intrinsics else None, score, after)
+        res.refined_yaml = write_refined_yaml(emb, T, K if fit_intrinsics else None, score, after, given_out)
         res.refined_score = after
         sils = scorer.silhouettes(camera_with(emb, T, K))
         res.refined_sim_iou = None if sim_masks is None else simulator_iou(sim_masks, sils)
@@ -451,12 +470,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dataset", help="LeRobotDataset root (folder with meta/info.json) or a repo id in HF_LEROBOT_HOME")
     p.add_argument("embodiment", help="embodiment YAML (configs/embodiments/*.yaml)")
     p.add_argument("--episodes", type=int, nargs="+", default=None, help="episode indices (default: 4 spread out)")
-    p.add_argument("--frames", type=int, default=4, help="sampled frames per episode")
-    p.add_argument("--gap", type=int, default=8, help="frames between the two images of the motion term")
+    p.add_argument("--frames", type=int, default=4, help="sampled frames per episode (>= 1)")
+    p.add_argument("--gap", type=int, default=8, help="frames between the two images of the motion term (>= 1)")
     p.add_argument("--out", default=None, help="output folder (default: DATASET/temporal_flow_check)")
     p.add_argument("--video", action="store_true", help="also one MP4 per checked episode")
     p.add_argument("--refine", action="store_true",
-                   help="fit the camera extrinsics to the frames; writes <embodiment>_refined.yaml next to it")
+                   help="fit the camera extrinsics to the frames; writes <embodiment>_refined.yaml next to it, or "
+                        "under --out when given")
     p.add_argument("--fit-intrinsics", action="store_true", help="with --refine: also fit fx, fy")
     return p
 

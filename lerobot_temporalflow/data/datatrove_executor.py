@@ -120,6 +120,7 @@ class MergeLabelParts(PipelineStep):
 
 
 TASK_COMM = "label-task-"  # a task process's command name, then its rank
+POLL_S = 0.5  # _run_local_tasks: how often each running task's process is checked for having died
 
 
 class TaskLostError(WorkerLostError):
@@ -157,7 +158,8 @@ def _run_local_tasks(pipeline, tasks: int, ranks, workers: int, logging_dir: Pat
     whose process was killed (the pool replaces the worker, the task's result never comes). Here every task's
     process sentinel is watched, as labelling._run_workers does for episodes: a task that dies stops the hand-out,
     the tasks in flight finish (their parts and markers are kept for the resume), then TaskLostError names it. A task
-    that raises re-raises here, after the same wait."""
+    that raises re-raises here, after the same wait. Each task is also polled (is_alive), since its own children can
+    keep its sentinel from ever signalling."""
     import multiprocessing as mp
     from multiprocessing.connection import wait
 
@@ -175,7 +177,10 @@ def _run_local_tasks(pipeline, tasks: int, ranks, workers: int, logging_dir: Pat
                 running[proc.sentinel] = (rank, proc, recv)
             if not running:
                 break
-            for sentinel in wait(list(running)):
+            ready = set(wait(list(running), timeout=POLL_S))
+            # A task's sentinel alone is not enough: the processes it forked (datatrove's Manager) inherit the write
+            # end of its sentinel pipe and outlive a kill -9, so the pipe never closes; is_alive() reaps it instead.
+            for sentinel in [s for s, (_, proc, _) in running.items() if s in ready or not proc.is_alive()]:
                 rank, proc, recv = running.pop(sentinel)
                 try:  # a killed task's pipe is closed with nothing in it: poll() says readable, recv() EOFError
                     result = recv.recv() if recv.poll() else None

@@ -186,6 +186,9 @@ def _worker_main(conn, inherited):
             return
 
 
+POLL_S = 0.5  # _run_workers: how often each busy worker's process is checked for having died
+
+
 def _how_it_died(code) -> str:
     if code is None:
         return "stopped answering"
@@ -244,9 +247,10 @@ def _run_workers(tasks, workers: int, on_done, parts: Path):
             busy = [s for s in slots if s.ep is not None]
             if not busy:
                 break
-            ready = set(wait([s.conn for s in busy] + [s.proc.sentinel for s in busy]))
+            ready = set(wait([s.conn for s in busy] + [s.proc.sentinel for s in busy], timeout=POLL_S))
             for s in busy:
-                if s.conn not in ready and s.proc.sentinel not in ready:
+                # is_alive() too: a process the worker forked would hold its pipe and sentinel open past its death
+                if s.conn not in ready and s.proc.sentinel not in ready and s.proc.is_alive():
                     continue
                 msg = None
                 try:

@@ -102,22 +102,41 @@ def test_a_perturbed_calibration_scores_lower_and_warns_when_far_off(rendered_da
     assert "WARNING: alignment score" in err and "image_ops" in err
 
 
-def test_refine_raises_the_score_and_writes_a_yaml_beside_the_original(rendered_dataset, tmp_path):
-    """--refine's fit is written next to the file and never over it, and it scores higher than the guess. (How close
-    it gets to the true camera is measured in benchmarks/calibration_check_sim.py: not to 5 mm on 128-px frames.)"""
+def test_refine_raises_the_score_and_writes_the_yaml_under_out_not_beside_the_original(rendered_dataset, tmp_path):
+    """--refine with --out writes its fit there and nothing beside the input (a shipped file's folder stays as it
+    is), with the input's relative robot path made absolute; the fit scores higher than the guess. (How close it
+    gets to the true camera is measured in benchmarks/calibration_check_sim.py: not to 5 mm on 128-px frames.)"""
+    import os
+
     from lerobot_temporalflow.data.embodiment import Embodiment
 
-    bad = _perturbed_yaml(tmp_path, [0.02, -0.03, 0.01, 0.015, -0.02, 0.01])  # ~2.1 deg, ~2.7 cm
+    shipped = tmp_path / "configs"  # stands in for configs/embodiments/
+    shipped.mkdir()
+    bad = _perturbed_yaml(tmp_path, [0.02, -0.03, 0.01, 0.015, -0.02, 0.01]).rename(shipped / "perturbed.yaml")
+    raw = yaml.safe_load(bad.read_text())  # ~2.1 deg, ~2.7 cm off; its URDF relative to its own folder
+    raw["robot"]["urdf"] = os.path.relpath(Embodiment.load(SO101_YAML).resolve_path(raw["robot"]["urdf"]), shipped)
+    bad.write_text(yaml.safe_dump(raw))
     before = bad.read_text()
     res = _cli(rendered_dataset, bad, "--frames", "2", "--refine", "--out", tmp_path / "out")
     assert res.returncode == 0, res.stderr  # through the console script
-    assert bad.read_text() == before
+    assert sorted(p.name for p in shipped.iterdir()) == ["perturbed.yaml"] and bad.read_text() == before
     score = float(next(ln for ln in res.stdout.splitlines() if ln.startswith("alignment score")).split()[2])
     after = float(next(ln for ln in res.stdout.splitlines() if ln.startswith("refined:")).split()[3].rstrip(";,"))
     assert after > score + 0.05, (score, after)
-    fixed = Embodiment.load(tmp_path / "perturbed_refined.yaml")
-    assert fixed.name == "so101_front_refined" or fixed.name.endswith("_refined")
+    written = tmp_path / "out" / "perturbed_refined.yaml"
+    assert f"wrote {written}" in res.stdout, res.stdout
+    fixed = Embodiment.load(written)
+    assert fixed.name.endswith("_refined")
     assert not np.allclose(fixed.T_cam_from_base, Embodiment.load(bad).T_cam_from_base)
+    assert fixed.robot.num_links == Embodiment.load(bad).robot.num_links  # its URDF still resolves from out/
+
+
+def test_check_refuses_zero_frames_in_one_line(rendered_dataset, tmp_path):
+    """--frames 0 sampled no frame at all and was reported as 'no episode among [...] is longer than the gap'."""
+    res = _cli(rendered_dataset, SO101_YAML, "--frames", "0", "--out", tmp_path / "out")
+    assert res.returncode == 2, res.stdout + res.stderr
+    assert res.stderr.strip() == "lerobot-temporalflow-check: error: --frames 0: must be >= 1", res.stderr
+    assert not (tmp_path / "out").exists()
 
 
 def _sim_iou(stdout):

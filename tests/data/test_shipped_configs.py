@@ -111,15 +111,18 @@ def _run(cmd, cwd, env, timeout=240) -> str:
     return res.stdout
 
 
-# the wheel's view: where the package, its configs and a scene set's members are; which editable finder loaded
+# an install's view: where the package, a recipe, a scene set's members and the recorders' embodiments are; which
+# editable finder loaded
 PROBE = """
 import json, sys
 import lerobot_temporalflow
 from lerobot_temporalflow.data.embodiment import Embodiment
 from lerobot_temporalflow.shipped_configs import resolve_config
+from lerobot_temporalflow.sim import aloha, libero
 scenes = Embodiment.load("libero_panda_agentview_eef_scenes.yaml")
 print(json.dumps({"package": lerobot_temporalflow.__file__, "recipe": str(resolve_config("libero.yaml", "train")),
                   "members": sorted({str(m.path) for m in scenes.members.values()}),
+                  "recorders": [str(aloha.EMBODIMENT), str(libero.EMBODIMENT_YAML)],
                   "editable": sorted(m for m in sys.modules if m.startswith("__editable__"))}))
 """
 
@@ -154,6 +157,8 @@ def test_a_wheel_install_labels_with_a_shipped_embodiment_by_name(tmp_path):
     assert seen["package"] == str(site / "lerobot_temporalflow" / "__init__.py") and seen["editable"] == []
     assert seen["recipe"] == str(shipped / "train" / "libero.yaml")
     assert seen["members"] and all(Path(m).parent == shipped / "embodiments" for m in seen["members"])
+    recorders = [shipped / "embodiments" / n for n in ("aloha_top.yaml", "libero_panda_agentview.yaml")]
+    assert seen["recorders"] == [str(p) for p in recorders]  # `sim.aloha record --label` used to end in a traceback
 
     root = make_libero_like_dataset(tmp_path / "libero_tiny", lengths=(20,))
     _run([py.parent / "lerobot-temporalflow-label", root, "libero_panda_agentview.yaml", "--num-workers", "1",

@@ -198,3 +198,69 @@ def test_a_bad_checkpoint_is_one_line_naming_it(tiny_dataset, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"lerobot-temporalflow-diagnose: --checkpoint {tmp_path / 'nope'}: no config.json (expected a "
                    "pretrained_model directory)"]
+
+
+@pytest.fixture(scope="module")
+def sidecar_checkpoint(tmp_path_factory):
+    """A LIBERO-like dataset labelled into a sidecar (tests/data/data_fixtures.py) and an untrained tiny checkpoint
+    for it, as in tests/policy/test_sidecar_training.py."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_temporalflow.data.labelling import label_dataset
+    from tests.data.data_fixtures import LIBERO_YAML, make_libero_like_dataset
+
+    base = tmp_path_factory.mktemp("diag_side")
+    root = make_libero_like_dataset(base / "libero_tiny", lengths=(20, 18))
+    label_dataset(root, LIBERO_YAML, num_workers=1, progress=False)
+    meta = LeRobotDataset("local/libero_tiny", root=root).meta
+    policy, pre, post = make_policy_and_processors(meta, history_camera="observation.images.image")
+    return root, _save(policy, pre, post, base / "ckpt")
+
+
+def _diagnose_cli(*args):
+    return subprocess.run([str(VENV_BIN / "lerobot-temporalflow-diagnose"), *map(str, args)], env=_env(),
+                          capture_output=True, text=True, cwd="/", timeout=600)
+
+
+def _copy(root, to):
+    import shutil
+
+    shutil.copytree(root, to)
+    return to
+
+
+def test_console_script_stale_sidecar_is_one_line_and_status_2(sidecar_checkpoint, tmp_path):
+    from tests.data.data_fixtures import rewrite_column
+
+    root, ckpt = sidecar_checkpoint
+    root = _copy(root, tmp_path / "libero_tiny")
+    rewrite_column(root, "observation.joint_pos", lambda q: q + 0.1)  # the robot moved differently: labels stale
+    res = _diagnose_cli("--checkpoint", ckpt, "--dataset-root", root, "--max-frames", "2", "--pictures", "0")
+    assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr[-3000:]
+    line = [ln for ln in res.stderr.splitlines() if ln.startswith("lerobot-temporalflow-diagnose: ")]
+    assert len(line) == 1 and "stale flow labels: the dataset at " in line[0] and str(root) in line[0], res.stderr
+
+
+def test_console_script_refuses_zero_max_frames_up_front(sidecar_checkpoint, tmp_path):
+    root, ckpt = sidecar_checkpoint
+    res = _diagnose_cli("--checkpoint", ckpt, "--dataset-root", root, "--max-frames", "0", "--out", tmp_path / "o")
+    assert res.returncode == 2, res.stderr[-3000:]
+    assert res.stderr.strip() == "lerobot-temporalflow-diagnose: --max-frames 0: must be >= 1", res.stderr[-3000:]
+    assert not (tmp_path / "o").exists()
+
+
+def test_console_script_says_the_flow_section_was_skipped_without_labels(sidecar_checkpoint, tmp_path):
+    import shutil
+
+    root, ckpt = sidecar_checkpoint
+    root = _copy(root, tmp_path / "libero_tiny")
+    shutil.rmtree(root / "temporal_flow")
+    res = _diagnose_cli("--checkpoint", ckpt, "--dataset-root", root, "--max-frames", "2", "--batch-size", "2",
+                        "--pictures", "0", "--out", tmp_path / "o")
+    assert res.returncode == 0, res.stderr[-3000:]
+    why = (f"no flow labels found for the checkpoint's queries (8, 15) at {root} (neither label features nor a label "
+           "sidecar)")
+    assert [ln for ln in res.stdout.splitlines() if "skipped" in ln] == [f"flow section skipped: {why}"], res.stdout
+    report = json.loads((tmp_path / "o" / "diagnostics.json").read_text())
+    assert report["flow"] == {"skipped": why} and list(report["loss"]) == ["correct", "removed", "swapped",
+                                                                           "other_episode"]
