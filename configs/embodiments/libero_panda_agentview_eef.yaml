@@ -1,7 +1,7 @@
 # LIBERO Panda, agentview camera, for LeRobot's public LIBERO datasets, which store no arm joint angles:
 # `observation.state` = eef pos (3) + axis-angle (3) + gripper qpos (2) (LeRobot 0.7.1
 # lerobot/sim/integrations/libero.py canonical_observation: cat(robot0_eef_pos, _quat_to_axisangle(robot0_eef_quat),
-# robot0_gripper_qpos)). The arm joints are solved from that pose (data/pose_joints.py; LABELLING.md).
+# robot0_gripper_qpos)). The arm joints are solved from that pose (data/pose_joints.py; docs/labelling.md).
 # Scene class: libero_spatial / libero_goal / libero_10 kitchen+tabletop (Libero_Tabletop_Manipulation); camera and base as in libero_panda_agentview.yaml.
 name: libero_panda_agentview_eef
 

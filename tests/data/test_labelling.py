@@ -438,7 +438,7 @@ def test_merge_only_flags_matching_the_parts_are_accepted(dataset_copy):
 
 
 def test_cli_short_episode_rho_below_its_length_is_labelled_as_documented(tmp_path):
-    """Item 13: LABELLING.md and --help said --allow-short-episodes labels short episodes "all-masked", yet a
+    """Item 13: docs/labelling.md and --help said --allow-short-episodes labels short episodes "all-masked", yet a
     10-frame episode gets rho=8 labels (frames 8, 9): the right behaviour. Docs, help and error now say so."""
     from data_fixtures import make_libero_like_dataset
 
@@ -456,6 +456,6 @@ def test_cli_short_episode_rho_below_its_length_is_labelled_as_documented(tmp_pa
     assert a["mask_8"][38:40].any()  # rho=8 < 10 frames: frames 8 and 9 are labelled
     helptext = " ".join(_cli("--help").stdout.split())
     assert "a rho shorter than the episode labels its frames t >= rho; a rho >= its length is all-masked" in helptext
-    doc = " ".join((REPO / "lerobot_temporalflow" / "data" / "LABELLING.md").read_text().split())
+    doc = " ".join((REPO / "docs" / "labelling.md").read_text().split())
     assert "labels them all-masked" not in doc
     assert "a ρ shorter than the episode still labels its frames t ≥ ρ" in doc
