@@ -78,7 +78,10 @@ def train_stage(run: Path, train_root: Path, row: str, seed: int, a) -> Path:
                "--resume=true"]
     else:
         shutil.rmtree(out, ignore_errors=True)  # started but no checkpoint yet: start again
-        extra = [*history_flags(mode, memory), f"--policy.optimizer_lr={a.lr}",
+        # Relative actions (chunk minus the current joint positions, pi0.5's use_relative_actions): the held posture
+        # is then a zero offset and the pan's offsets depend on the phase alone, so the tiny model's budget goes to
+        # the part of the task that needs history. With absolute targets pi0.5 stayed 24x above the bound.
+        extra = [*history_flags(mode, memory), "--policy.use_relative_actions=true", f"--policy.optimizer_lr={a.lr}",
                  f"--policy.scheduler_warmup_steps={max(1, a.steps // 15)}",
                  f"--policy.scheduler_decay_steps={a.steps}", "--policy.scheduler_decay_lr=1e-5",
                  f"--save_freq={min(a.save_every, a.steps)}"]
@@ -145,8 +148,10 @@ def row_seed(root: Path, row: str, seed: int, a) -> dict:
                            for rho, f in diag.get("flow", {}).items() if "epe_px" in f},
               "eval": ev, "seconds": times}
     done.write_text(json.dumps(result, indent=1))
-    print(f"[{time.strftime('%H:%M:%S')}] {row} seed {seed} done: ambiguous {heldout['ambiguous']['error']:.4f}, "
-          f"other {heldout['other']['error']:.4f}, success {ev['successes']}/{ev['n']} "
+    amb, other = heldout["ambiguous"], heldout["other"]
+    print(f"[{time.strftime('%H:%M:%S')}] {row} seed {seed} done: flow-matching loss ambiguous "
+          f"{amb['flow_matching_loss']:.4f} (single-frame bound {amb['flow_matching_bound']:.4f}), other "
+          f"{other['flow_matching_loss']:.4f}, success {ev['successes']}/{ev['n']} "
           f"({times['train_s'] / 60:.1f} min train)", flush=True)
     return result
 
@@ -156,7 +161,6 @@ def measure(checkpoint: Path, heldout: Path, train: Path | None = None, seed: in
     """Held-out action error and flow-matching loss of a checkpoint on every held-out frame, split by the recorded
     ambiguity flag, and the single-frame bound in the same (normalized) units."""
     import torch
-    from lerobot.processor import NormalizerProcessorStep
     from lerobot.utils.constants import ACTION
 
     from lerobot_temporalflow.diagnostics import evaluate_batch, load, matched_noise_time
@@ -165,13 +169,8 @@ def measure(checkpoint: Path, heldout: Path, train: Path | None = None, seed: in
     policy, pre, ds, _, _ = load(checkpoint, heldout)
     cfg = policy.config
     policy.config.flow_loss_weight = 0.0
-    normalizer = next(s for s in pre.steps if isinstance(s, NormalizerProcessorStep))
-
-    def normalize(chunks: np.ndarray) -> np.ndarray:
-        return normalizer._normalize_action(torch.as_tensor(chunks, dtype=torch.float32), inverse=False).numpy()
-
     flags = np.asarray(ds.hf_dataset.with_format("numpy")["labels.ambiguous"]).reshape(-1).astype(bool)
-    err, fm = [], []
+    err, fm, targets, valids, noises, times = [], [], [], [], [], []
     shape = (cfg.chunk_size, cfg.max_action_dim)
     collate = torch.utils.data.default_collate
     a_dim = cfg.output_features[ACTION].shape[0]
@@ -186,14 +185,26 @@ def measure(checkpoint: Path, heldout: Path, train: Path | None = None, seed: in
             target = batch[ACTION][:, :, :a_dim]
             valid = (~batch["action_is_pad"]).float()[..., None].expand_as(target)  # (B, chunk) -> (B, chunk, A)
             err += (((pred - target) ** 2 * valid).flatten(1).sum(1) / valid.flatten(1).sum(1)).tolist()
+            targets.append(target.numpy())
+            valids.append((~batch["action_is_pad"]).numpy())
+            noises.append(noise[:, :, :a_dim].numpy())
+            times.append(t.numpy())
     err, fm = np.asarray(err), np.asarray(fm)
-    bound = so101_sweep.single_frame_bound(heldout, train, normalize=normalize, chunk_size=cfg.chunk_size)
+    targets, valids, noises, times = (np.concatenate(v) for v in (targets, valids, noises, times))
+    # The bounds, in the units of the policy's loss (its normalized actions, as the batch carries them)
+    groups = so101_sweep.twin_groups(so101_sweep.load_frames(heldout, cfg.chunk_size)["keys"])
+    fm_bound = so101_sweep.flow_matching_bound(targets, noises, times, valids, groups)
+    mse_bound = so101_sweep.within_group_error(targets, valids[..., None], groups)
+    proof = so101_sweep.single_frame_bound(heldout, train, chunk_size=cfg.chunk_size) if train else None
 
     def split(mask):
-        return {"error": float(err[mask].mean()), "flow_matching_loss": float(fm[mask].mean()), "frames": int(mask.sum())}
+        return {"flow_matching_loss": float(fm[mask].mean()), "flow_matching_bound": float(fm_bound[mask].mean()),
+                "sampled_error": float(err[mask].mean()), "mse_bound": float(np.nan_to_num(mse_bound[mask]).mean()),
+                "frames": int(mask.sum())}
 
-    return {"ambiguous": split(flags), "other": split(~flags), "bound": bound, "history_mode": cfg.history_mode,
-            "flow_loss_weight": cfg.flow_loss_weight, "tokenizer_max_length": cfg.tokenizer_max_length}
+    return {"ambiguous": split(flags), "other": split(~flags), "radians": proof, "history_mode": cfg.history_mode,
+            "flow_loss_weight": cfg.flow_loss_weight, "tokenizer_max_length": cfg.tokenizer_max_length,
+            "per_frame": {"flow_matching_loss": fm.tolist(), "flow_matching_bound": fm_bound.tolist()}}
 
 
 # ------------------------------------------------------------------------------------------------ table
@@ -217,12 +228,15 @@ def table(root: Path) -> str:
     done = [json.loads(p.read_text()) for p in sorted((root / "runs").glob("*/seed*/done.json"))]
     if not done:
         return "no row-seed has finished yet"
-    bound = done[0]["heldout"]["bound"]
+    h = done[0]["heldout"]
+    amb, other = h["ambiguous"], h["other"]
     lines = [
-        f"Held-out: {done[0]['heldout']['ambiguous']['frames']} ambiguous + {done[0]['heldout']['other']['frames']} "
-        f"other frames. Single-frame bound on the ambiguous frames: {bound['bound']:.4f} (normalized action units, "
-        f"{bound['twin_pairs']} twin pairs in {bound['groups']} groups of byte-identical image + state).", "",
-        "| row | seeds | action error, ambiguous | action error, other | FM loss, ambiguous | removed | swapped | "
+        f"Held-out: {amb['frames']} ambiguous + {other['frames']} other frames, the same noise and time per frame for "
+        f"every model. Single-frame bound on the ambiguous frames (normalized action units): flow-matching loss "
+        f"{amb['flow_matching_bound']:.4f} (the Bayes-optimal single-frame velocity), squared chunk error "
+        f"{amb['mse_bound']:.4f} for the best point prediction, {2 * amb['mse_bound']:.4f} for a perfect single-frame "
+        "sampler; on the other frames all three are 0.", "",
+        "| row | seeds | FM loss, ambiguous | FM loss, other | sampled chunk error, ambiguous | removed | swapped | "
         "other episode | EPE t-8 / zero px | success (Wilson 95 %) | train min |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
@@ -237,9 +251,9 @@ def table(root: Path) -> str:
         epe_s = (f"{np.mean([e[next(iter(e))]['model'] for e in epe]):.1f} / "
                  f"{np.mean([e[next(iter(e))]['zero'] for e in epe]):.1f}") if epe else "–"
         lines.append(
-            f"| {row} | {len(rs)} | {interval([r['heldout']['ambiguous']['error'] for r in rs])} | "
-            f"{interval([r['heldout']['other']['error'] for r in rs])} | "
-            f"{interval([r['heldout']['ambiguous']['flow_matching_loss'] for r in rs])} | {diag('removed')} | "
+            f"| {row} | {len(rs)} | {interval([r['heldout']['ambiguous']['flow_matching_loss'] for r in rs])} | "
+            f"{interval([r['heldout']['other']['flow_matching_loss'] for r in rs])} | "
+            f"{interval([r['heldout']['ambiguous']['sampled_error'] for r in rs])} | {diag('removed')} | "
             f"{diag('swapped')} | {diag('other_episode')} | {epe_s} | {k}/{n} [{lo:.2f}, {hi:.2f}] | "
             f"{np.mean([r['seconds']['train_s'] for r in rs]) / 60:.1f} |")
     return "\n".join(lines)

@@ -364,6 +364,33 @@ def within_group_error(targets: np.ndarray, valid: np.ndarray, groups: list[np.n
     return out
 
 
+def flow_matching_bound(targets: np.ndarray, noise: np.ndarray, time: np.ndarray, valid: np.ndarray,
+                        groups: list[np.ndarray]) -> np.ndarray:
+    """Per frame: the flow-matching loss of the Bayes-optimal single-frame velocity at that frame's noise and time.
+
+    pi0.5's objective (lerobot.policies.common.flow_matching, NOISE_AT_ONE): x = t eps + (1 - t) a, target
+    u = eps - a, loss = mean over valid elements of (u - v(x, t, o))^2. A policy that sees only o cannot tell the
+    members of o's twin group apart; the best velocity it can output is E[u | x, t, group], the average of
+    eps_j - a_j over the members a_j weighted by the posterior of eps_j = (x - (1 - t) a_j) / t under eps ~ N(0, I)
+    (the members as they occur in the data). Its loss lower-bounds any single-frame policy's on average over noise;
+    it is 0 for a frame in no group (its velocity is determined). targets (N, chunk, A) in the policy's normalized
+    units, noise (N, chunk, A) and time (N,) the draws the models are evaluated with, valid (N, chunk)."""
+    out = np.zeros(len(targets))
+    for g in groups:
+        a = targets[g].astype(np.float64)  # (G, chunk, A)
+        for m, i in enumerate(g):
+            t = float(time[i])
+            x = t * noise[i] + (1 - t) * a[m]
+            eps = (x[None] - (1 - t) * a) / t  # (G, chunk, A): the noise each member would need
+            log_w = -0.5 * (eps ** 2).reshape(len(g), -1).sum(1)
+            w = np.exp(log_w - log_w.max())
+            w /= w.sum()
+            expected = np.tensordot(w, eps - a, axes=1)  # E[u | x, t, group], (chunk, A)
+            err = (noise[i] - a[m] - expected) ** 2 * valid[i][:, None]
+            out[i] = err.sum() / (valid[i].sum() * a.shape[-1])
+    return out
+
+
 def load_frames(root, chunk_size: int = 16) -> dict:
     """A recording read back from the dataset: ``keys`` (observation_key per frame), ``flags`` (labels.ambiguous),
     ``episode``, ``chunks`` (N, chunk, A) and ``valid`` (N, chunk) as LeRobot builds action chunks (the episode's last

@@ -201,3 +201,27 @@ def test_experiment_runs_every_stage_and_resumes_a_killed_training(tmp_path):
     # the table command reprints what finished
     res = subprocess.run([*cmd[:3], "--table"], env=_env(), capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert "| queries_l1 | 1 |" in res.stdout
+
+
+def test_flow_matching_bound_is_the_bayes_velocity_loss_of_a_twin_group():
+    """At t = 1 (pure noise) the posterior over a group's members is uniform, so the best velocity's loss is the
+    group's spread (within_group_error); as t -> 0 the noisy chunk tells the member and the loss vanishes; a frame
+    in no group, or a group of identical chunks, is determined (0)."""
+    rng = np.random.default_rng(0)
+    targets = rng.normal(size=(5, 16, 6))
+    targets[4] = targets[3]  # frames 3 and 4: identical chunks
+    valid = np.ones((5, 16), bool)
+    valid[1, 12:] = False  # padded steps past an episode end leave the loss
+    noise = rng.normal(size=(5, 16, 6))
+    groups = [np.array([0, 1, 2]), np.array([3, 4])]
+    at_one = so101_sweep.flow_matching_bound(targets, noise, np.ones(5), valid, groups)
+    spread = so101_sweep.within_group_error(targets, valid[..., None], groups)
+    # uniform posterior: E[u | x] = eps - mean(a); the loss is |a_m - mean(a)|^2 over the frame's valid steps
+    mean = targets[:3].mean(0)
+    expected = [((targets[m] - mean) ** 2 * valid[m][:, None]).sum() / (valid[m].sum() * 6) for m in range(3)]
+    assert np.allclose(at_one[:3], expected) and np.allclose(at_one[3:], 0.0)
+    assert np.all(spread[:3] <= np.asarray(expected) + 1e-12)  # the group mean over valid steps is the point optimum
+    near_zero = so101_sweep.flow_matching_bound(targets, noise, np.full(5, 1e-3), valid, groups)
+    assert np.all(near_zero < 1e-6)
+    alone = so101_sweep.flow_matching_bound(targets, noise, np.full(5, 0.5), valid, [])
+    assert np.array_equal(alone, np.zeros(5))

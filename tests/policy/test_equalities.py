@@ -1,0 +1,400 @@
+"""Equalities the review checked by hand (issue 22 §5), pinned.
+
+- The training forward's velocity is the denoising step's velocity at the same x_t and t (full prefix pass,
+  history_cache=naive) in every history mode, with both attention kernels, over a batch that mixes prompt lengths,
+  an absent camera and episode-start history.
+- Knowledge insulation changes gradients, never values.
+- q8_only / q15_only train on their own interval and read only their own frames.
+- history_mode=mem is LeRobot's own pi0.5 ``use_visual_memory`` path, bit for bit.
+- docs/method_choices.md: the queries read the discretised state; L_temp's batch mean counts unsupervised rows as 0.
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import pytest
+import torch
+from lerobot.policies.common.flow_matching import FlowConvention, make_flow_matching_inputs
+
+from lerobot_temporalflow.constants import flow_key, flow_mask_key
+from lerobot_temporalflow.temporal import masked_flow_loss
+from tests.inference.test_policy_history import configured, raw_obs
+from tests.policy.tiny import HEAD, WRIST, make_policy_and_processors, make_tiny_pi05_policy, training_batch
+
+MODES = ("queries", "q8_only", "q15_only", "multi_frame", "none")  # HISTORY_MODES but mem (its own test below)
+KERNELS = ("block_sparse", "dense")
+# Three prompt lengths in one batch. The longest, "Task: push the red square to the left corner, State: <6 bins>;
+# \nAction: ", is at most 53 + 24 + 10 = 87 char tokens: a 96-token budget never cuts it (PromptTooLongError).
+TASKS = ("go", "push the square", "push the red square to the left corner")
+PROMPT_BUDGET = 96
+# dataset rows: ep 0 at t=3 (t-15, t-8 padded), t=12 (t-15 padded), t=20 (valid); ep 1 at t=6 (both padded)
+ROWS = (3, 12, 20, 30)
+MEM = dict(history_mode="mem", use_visual_memory=True, memory_frames=3, memory_stride=8,
+           memory_temporal_attention_every=1)  # the tiny preset's SigLIP has one layer
+
+
+@contextlib.contextmanager
+def velocities(model):
+    """Collects every velocity the action expert emits: action_out_proj runs once per training forward and once
+    per Euler step (TemporalFlowPytorch.forward / denoise_step)."""
+    seen = []
+    handle = model.action_out_proj.register_forward_hook(lambda _m, _i, v: seen.append(v.detach().clone()))
+    try:
+        yield seen
+    finally:
+        handle.remove()
+
+
+@contextlib.contextmanager
+def drawn(model, noise, time):
+    """policy.forward draws exactly this noise and time (instance attributes shadow PI05Pytorch's samplers)."""
+    model.sample_noise = lambda shape, device: noise.to(device)
+    model.sample_time = lambda bsize, device: time.to(device)
+    try:
+        yield
+    finally:
+        del model.sample_noise, model.sample_time
+
+
+def training_velocity(policy, batch, noise, time):
+    """v_t of lerobot-train's path: TemporalFlowPolicy.forward in train mode."""
+    policy.train()
+    with drawn(policy.model, noise, time), velocities(policy.model) as seen:
+        policy.forward(batch)
+    assert len(seen) == 1
+    return seen[0]
+
+
+@torch.no_grad()
+def denoising_velocity(policy, batch, x_t, time):
+    """The velocity one Euler step of sample_actions computes at (x_t, time), composed as sample_actions composes it:
+    the full prefix/KV pass, the action-readable columns, denoise_step."""
+    policy.eval()
+    model = policy.model
+    images, img_masks, tokens, masks, history = policy._model_inputs(batch)
+    _, kv, pads, groups = model.encode_prefix(images, img_masks, tokens, masks, history)
+    kv, pads, groups = model.action_readable_cache(kv, pads, groups)
+    return model.denoise_step(pads, kv, x_t, time, prefix_groups=groups)
+
+
+@pytest.fixture(scope="module")
+def built(tiny_dataset):
+    """(policy, batch) per (mode, kernel, camera), each policy built once; batch as lerobot-train collates it, with
+    three tasks and, for camera="wrist_missing", no wrist image (pi05 then feeds an empty, masked camera)."""
+    policies = {}
+
+    def build(mode, kernel, camera):
+        if (mode, kernel) not in policies:
+            policies[mode, kernel] = make_policy_and_processors(
+                tiny_dataset.meta, history_mode=mode, attention_kernel=kernel, tokenizer_max_length=PROMPT_BUDGET
+            )
+        policy, pre, _ = policies[mode, kernel]
+        raw = training_batch(tiny_dataset, policy.config, indices=ROWS)
+        raw["task"] = [TASKS[i % len(TASKS)] for i in range(len(ROWS))]
+        batch = pre(raw)
+        if camera == "wrist_missing":
+            batch = {k: v for k, v in batch.items() if not k.startswith(WRIST)}
+        return policy, batch
+
+    yield build
+    for policy, _, _ in policies.values():
+        policy.close()
+
+
+def exact_in(mode: str, kernel: str) -> bool:
+    """Where the two passes sum the same terms in the same order.
+
+    block_sparse: each action block reads the same columns in the same order in both passes (P_std, queries, actions),
+    so the products and sums are the same: bitwise. dense with queries: the training pass's action rows run eager
+    softmax and weights @ V over every column, V8/V15 included (masked: exact zeros); the denoising step has dropped
+    those columns first (action_readable_cache). Same non-zero terms over a longer reduction, so the sums block
+    differently: 2.4e-7 at most measured on |v| ~ 1.8 (a few fp32 ulps), bitwise once the step keeps every column.
+    multi_frame / none: actions read every column, nothing is dropped: bitwise."""
+    return kernel == "block_sparse" or mode in ("multi_frame", "none")
+
+
+def assert_same_velocity(got, want, exact):
+    if exact:
+        assert torch.equal(got, want), (got - want).abs().max().item()
+    else:
+        diff = (got - want).abs().max().item()
+        assert diff <= 1e-6, diff  # fp32 summation order only, see exact_in
+
+
+# 1. Training forward == inference step -----------------------------------------------------------------------------
+@pytest.mark.parametrize("camera", ["all", "wrist_missing"])
+@pytest.mark.parametrize("kernel", KERNELS)
+@pytest.mark.parametrize("mode", MODES)
+def test_training_velocity_is_the_denoising_step_velocity(built, mode, kernel, camera, monkeypatch):
+    policy, batch = built(mode, kernel, camera)
+    # the batch really mixes what it claims to: three prompt lengths, a masked camera, padded and valid history
+    images, img_masks, tokens, masks, history = policy._model_inputs(batch)
+    assert len(set(masks.sum(-1).tolist())) == len(TASKS) and int(masks.sum(-1).max()) < PROMPT_BUDGET
+    assert len(img_masks) == 2 and bool(img_masks[0].all())
+    assert bool(img_masks[1].all()) if camera == "all" else not bool(img_masks[1].any())
+    if policy.config.uses_history:
+        assert bool(history.is_pad.all(-1).any()) and bool((~history.is_pad).all(-1).any())
+    actions = policy.prepare_action(batch)
+    generator = torch.Generator().manual_seed(0)
+    noise = torch.randn(actions.shape, generator=generator)
+    exact = exact_in(mode, kernel)
+
+    # at any t, one per row
+    time = torch.rand(actions.shape[0], generator=generator)
+    v_train = training_velocity(policy, batch, noise, time)
+    x_t, _, _ = make_flow_matching_inputs(actions, noise, time, convention=FlowConvention.NOISE_AT_ONE)
+    assert_same_velocity(denoising_velocity(policy, batch, x_t, time), v_train, exact)
+
+    # sample_actions itself (predict_action_chunk, the batch bringing its history: the full pass): its one Euler step
+    # is at t = 1, x_1 = noise, and its actions are noise - v
+    ones = torch.ones(actions.shape[0])
+    v_train = training_velocity(policy, batch, noise, ones)
+    with velocities(policy.model) as seen:
+        chunk = policy.predict_action_chunk(batch, noise=noise, num_steps=1)
+    assert len(seen) == 1
+    assert_same_velocity(seen[0], v_train, exact)
+    dim = chunk.shape[-1]
+    assert_same_velocity(chunk, (noise - v_train)[..., :dim], exact)
+
+    if not exact:  # the only difference is the dropped columns: keep them and the two passes agree bit for bit
+        keep_all = lambda self, kv, pads, groups: (kv, pads, groups)  # noqa: E731
+        monkeypatch.setattr(type(policy.model), "action_readable_cache", keep_all)
+        assert torch.equal(denoising_velocity(policy, batch, noise, ones), v_train)
+
+
+# 2. Knowledge insulation --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_knowledge_insulation_changes_gradients_not_values(tiny_dataset, kernel):
+    """KI is PaliGemmaWithExpertModel.knowledge_insulation (a switch, off in pi05; no PI05Config field): the action
+    rows read detached VLM keys/values. Values: unchanged. Gradients: L_action no longer reaches the VLM, nor the
+    temporal tokens (the queries are then trained by L_temp alone); the expert's gradient is unchanged."""
+    policy, pre, _ = make_policy_and_processors(tiny_dataset.meta, seed=1, attention_kernel=kernel)
+    batch = pre(training_batch(tiny_dataset, policy.config, indices=ROWS))
+    model = policy.model
+    switch = model.paligemma_with_expert
+    assert type(switch).knowledge_insulation is False
+    vlm_prefixes = ("paligemma_with_expert.paligemma.", "temporal.tokens.")  # the VLM and the tokens it reads
+    vlm = [p for n, p in model.named_parameters() if n.startswith(vlm_prefixes) and p.requires_grad]
+    expert = [p for n, p in model.named_parameters() if n.startswith("paligemma_with_expert.gemma_expert.")]
+    assert vlm and expert
+    actions = policy.prepare_action(batch)
+    generator = torch.Generator().manual_seed(5)
+    noise, time = torch.randn(actions.shape, generator=generator), torch.rand(actions.shape[0], generator=generator)
+    runs = {}
+    for ki in (False, True):
+        switch.knowledge_insulation = ki
+        try:
+            policy.train()
+            with drawn(model, noise, time):
+                loss, info = policy.forward(batch)
+            images, img_masks, tokens, masks, history = policy._model_inputs(batch)
+            action_losses, flow = model.forward(images, img_masks, tokens, masks, actions, noise, time, history)
+            grads = torch.autograd.grad(action_losses.mean(), vlm + expert, allow_unused=True)
+            grads = [torch.zeros_like(p) if g is None else g for p, g in zip(vlm + expert, grads, strict=True)]
+            chunk = policy.predict_action_chunk(batch, noise=noise)
+        finally:
+            del switch.knowledge_insulation  # back to the class default
+        runs[ki] = (loss.detach(), action_losses.detach(), {rho: f.detach() for rho, f in flow.items()},
+                    grads[: len(vlm)], grads[len(vlm):], chunk)
+    (l0, a0, f0, gv0, ge0, c0), (l1, a1, f1, gv1, ge1, c1) = runs[False], runs[True]
+    assert f0.keys() == f1.keys() == {8, 15}
+    if kernel == "dense":
+        # KI evaluates the VLM rows and the action rows as two eager calls over the same columns: each row's sums are
+        # the unsplit call's, bit for bit
+        assert torch.equal(l0, l1) and torch.equal(a0, a1)
+        assert all(torch.equal(f0[rho], f1[rho]) for rho in f0)
+    else:
+        # KI's split rows are evaluated by pi05's eager kernel over the full layout mask (the block plan describes
+        # unsplit rows only, block_attention.joint_attention): the same values in another fp32 summation order
+        # (4.8e-7 at most measured on losses ~1)
+        assert abs(l0.item() - l1.item()) <= 1e-6
+        assert (a0 - a1).abs().max().item() <= 1e-6
+        assert max((f0[rho] - f1[rho]).abs().max().item() for rho in f0) <= 1e-6
+    # the prefix pass and the denoising steps never split rows: inference is untouched
+    assert torch.equal(c0, c1)
+    assert sum(g.abs().sum().item() for g in gv0) > 0  # without KI, L_action trains the VLM and the queries
+    assert all(not g.any() for g in gv1)
+    for g0, g1 in zip(ge0, ge1, strict=True):
+        torch.testing.assert_close(g1, g0, rtol=1e-4, atol=1e-7)  # fp32 summation order (block_sparse vs eager)
+    assert sum(g.abs().sum().item() for g in ge1) > 0
+
+
+# 3. Single-query ablations --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(("mode", "rho", "frames"), [("q8_only", 8, (8,)), ("q15_only", 15, (15, 8))])
+def test_single_query_mode_trains_on_its_interval_only(tiny_dataset, mode, rho, frames):
+    """q8 reads {L, V8, V0, q8}: q8_only loads t-8 alone; q15 reads {L, V15, V8, V0, q15}: q15_only loads both. Each
+    has one decoder and one flow target: the batch without the other interval's labels trains."""
+    policy, pre, _ = make_policy_and_processors(tiny_dataset.meta, seed=2, history_mode=mode)
+    cfg = policy.config
+    assert cfg.query_offsets == (rho,) and cfg.history_frame_offsets == frames
+    assert cfg.image_observation_delta_indices == [-f for f in frames] + [0]
+    assert set(policy.model.temporal.decoders) == {f"flow_{rho}"}
+    assert policy.model.temporal.tokens.queries.shape[0] == 1
+    raw = training_batch(tiny_dataset, cfg, indices=ROWS)
+    assert raw[HEAD].shape[1] == len(frames) + 1
+    other = 8 if rho == 15 else 15
+    batch = {k: v for k, v in pre(raw).items() if k not in (flow_key(other), flow_mask_key(other))}
+    policy.train()
+    torch.manual_seed(0)
+    loss, info = policy.forward(batch)
+    assert torch.isfinite(loss)
+    assert f"flow_loss_{rho}" in info and f"flow_loss_{other}" not in info
+    assert info["flow_loss"] == info[f"flow_loss_{rho}"] > 0  # L_temp is the one query's loss
+    loss.backward()
+    assert policy.model.temporal.tokens.queries.grad.abs().sum() > 0
+    assert all(p.grad is not None and p.grad.abs().sum() > 0
+               for p in policy.model.temporal.decoders[f"flow_{rho}"].out.parameters())
+    policy.zero_grad()
+
+
+@pytest.mark.parametrize("history_cache", ["async", "naive"])
+def test_single_query_modes_read_only_their_frames_at_inference(tiny_dataset, history_cache):
+    """select_action with 16-step chunks replans at steps 0 and 16; the second replan reads step 1 (t-15) and step 8
+    (t-8). A different head frame at step 1 leaves q8_only's chunk bit for bit and changes q15_only's; one at step 8
+    changes both. Steps 1-15 serve the first chunk, which neither frame can reach."""
+    results = {}
+    for mode in ("q8_only", "q15_only"):
+        policy, pre, _ = make_policy_and_processors(tiny_dataset.meta, seed=3, history_mode=mode)
+        noise = torch.randn(2, policy.config.chunk_size, policy.config.max_action_dim,
+                            generator=torch.Generator().manual_seed(4))
+        runs = {}
+        for changed in (None, 1, 8):
+            steps = []
+            for s in range(17):
+                obs = raw_obs(s, batch=2)
+                if s == changed:
+                    obs[HEAD] = torch.rand(obs[HEAD].shape, generator=torch.Generator().manual_seed(99))
+                steps.append(pre(obs))
+            with configured(policy, history_cache=history_cache), torch.inference_mode():
+                runs[changed] = torch.stack([policy.select_action(b, noise=noise) for b in steps])  # (17, B, A)
+        policy.close()
+        for changed in (1, 8):
+            assert torch.equal(runs[changed][:16], runs[None][:16]), (mode, changed)
+        results[mode] = {changed: (runs[changed][16] - runs[None][16]).abs().max().item() for changed in (1, 8)}
+    assert results["q8_only"][1] == 0.0, results  # t-15 is never read
+    assert results["q8_only"][8] > 1e-6 and results["q15_only"][1] > 1e-6 and results["q15_only"][8] > 1e-6, results
+
+
+# 4. MEM is pi05's own path ------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_mem_is_lerobots_pi05_visual_memory_bit_for_bit(tiny_dataset, kernel):
+    """history_mode=mem with the weights of a genuine PI05Policy (use_visual_memory=True, same memory fields): the
+    same losses, gradients and chunks, and the same actions step by step through pi05's MEM queue."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.pi05.modeling_pi05 import PI05Policy, PI05Pytorch
+
+    ours, pre, _ = make_policy_and_processors(tiny_dataset.meta, seed=2, attention_kernel=kernel, **MEM)
+    pi05 = make_tiny_pi05_policy(tiny_dataset.meta, seed=7)  # other initial weights: the load below must matter
+    for field, value in MEM.items():  # MEM adds no parameter (memory.py reuses SigLIP's), so only the config changes
+        if field != "history_mode":
+            setattr(pi05.config, field, value)
+    pi05.reset()  # builds pi05's MEM queues from the config
+    assert type(pi05) is PI05Policy and type(pi05.model) is PI05Pytorch and pi05.model.config is pi05.config
+    pi05.load_state_dict(ours.state_dict(), strict=True)
+
+    batch = pre(training_batch(tiny_dataset, ours.config, indices=(3, 12, 20, 41)))
+    assert batch[HEAD].shape[1] == batch[WRIST].shape[1] == 3
+    pad = batch[f"{HEAD}_is_pad"][:, :-1]
+    assert bool(pad.all(-1).any()) and bool((~pad).all(-1).any())  # an episode start and full memory
+    runs = []
+    for policy in (ours, pi05):
+        policy.train()
+        torch.manual_seed(0)  # the same noise and time draws, in the same order
+        loss, _ = policy.forward(batch)
+        loss.backward()
+        grads = {n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None}
+        policy.zero_grad()
+        torch.manual_seed(0)
+        per_sample, _ = policy.forward(batch, reduction="none")
+        noise = torch.randn(4, 16, 32, generator=torch.Generator().manual_seed(1))
+        runs.append((loss.detach(), per_sample.detach(), grads, policy.predict_action_chunk(batch, noise=noise)))
+    (l0, s0, g0, c0), (l1, s1, g1, c1) = runs
+    assert torch.equal(l0, l1) and torch.equal(s0, s1)
+    assert g0.keys() == g1.keys() and len(g0) > 0
+    assert all(torch.equal(g0[n], g1[n]) for n in g0), [n for n in g0 if not torch.equal(g0[n], g1[n])][:5]
+    assert torch.equal(c0, c1)
+    # pi05's memory is live here: other past frames, other actions for the rows that have them
+    past = {**batch, HEAD: batch[HEAD].clone()}
+    past[HEAD][:, :-1] = torch.rand_like(past[HEAD][:, :-1])
+    moved = (pi05.predict_action_chunk(past, noise=noise) - c1).abs().amax(dim=(1, 2))
+    assert bool((moved > 1e-6)[~pad.all(-1)].all())
+
+    single = LeRobotDataset(tiny_dataset.repo_id, root=tiny_dataset.root)
+    noise = torch.randn(1, 16, 32, generator=torch.Generator().manual_seed(2))
+    rollouts = []
+    for policy in (ours, pi05):
+        policy.reset()
+        with torch.inference_mode():
+            rollouts.append(torch.stack([
+                policy.select_action(pre(torch.utils.data.default_collate([single[t]])), noise=noise)
+                for t in range(24)  # episode 0: replans at 0 and 16, the second with a full memory
+            ]))
+    assert torch.equal(rollouts[0], rollouts[1])
+    assert not torch.equal(rollouts[1][16], rollouts[1][0])
+
+
+# docs/method_choices.md ---------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def queries_bundle(tiny_dataset):
+    policy, pre, post = make_policy_and_processors(tiny_dataset.meta, seed=5)
+    yield policy, pre
+    policy.close()
+
+
+def test_queries_read_the_discretised_state(tiny_dataset, queries_bundle):
+    """pi0.5 writes the state into the prompt (group L) and q8/q15 read L: another state moves z_8 and z_15, while
+    V8/V15, which read only their own frame, keep their final states bit for bit."""
+    from lerobot_temporalflow.temporal import TokenGroup
+
+    policy, pre = queries_bundle
+    raw = training_batch(tiny_dataset, policy.config, indices=ROWS)
+    other = {**raw, "observation.state": raw["observation.state"].flip(0)}  # another row's state, same images
+    states = []
+    with torch.no_grad():
+        for batch in (pre(raw), pre(other)):
+            images, img_masks, tokens, masks, history = policy._model_inputs(batch)
+            prefix_out, _, _, groups = policy.model.encode_prefix(images, img_masks, tokens, masks, history)
+            states.append((tokens, prefix_out, groups))
+    (tokens0, out0, groups), (tokens1, out1, _) = states
+    assert not torch.equal(tokens0, tokens1)  # the state is in the prompt
+    for group in (TokenGroup.QUERY_8, TokenGroup.QUERY_15):
+        z = groups == int(group)
+        assert (out0[:, z] - out1[:, z]).abs().amax(dim=(1, 2)).min() > 1e-6, group  # every row's query moved
+    for group in (TokenGroup.HISTORY_15, TokenGroup.HISTORY_8):
+        patches = groups == int(group)
+        assert torch.equal(out0[:, patches], out1[:, patches]), group
+
+
+def test_temp_loss_is_the_batch_mean_with_unsupervised_rows_as_zero(tiny_dataset, queries_bundle, monkeypatch):
+    """L_temp = (1/B) sum_b (L8_b + L15_b) / 2 over every row: a row (or interval) with no valid patch adds exactly 0
+    and still counts in 1/B and in the 1/2 (eq. temploss per sample; the batch reduction is ours)."""
+    policy, pre = queries_bundle
+    batch = pre(training_batch(tiny_dataset, policy.config, indices=ROWS))
+    model = policy.model
+    seen = {}
+    real_forward = model.forward
+
+    def capture(*args, **kwargs):
+        seen["out"] = real_forward(*args, **kwargs)
+        return seen["out"]
+
+    monkeypatch.setattr(model, "forward", capture)
+    policy.train()
+    torch.manual_seed(0)
+    loss, info = policy.forward(batch)
+    _, flow = seen["out"]
+    is_pad = batch[f"{HEAD}_is_pad"][:, :-1].bool()  # (B, 2): t-15, t-8
+    per_rho = {}
+    for rho, frame in ((15, 0), (8, 1)):
+        target = batch[flow_key(rho)].reshape(len(ROWS), -1, 2)
+        mask = batch[flow_mask_key(rho)].reshape(len(ROWS), -1) * (~is_pad[:, frame])[:, None].float()
+        per_rho[rho], _ = masked_flow_loss(flow[rho], target, mask, policy.config.flow_huber_delta)
+    temp = torch.stack([per_rho[8], per_rho[15]]).mean(0)  # (2, B) -> (B,): (L8 + L15) / 2 per row
+    supervised = ~is_pad.all(-1)
+    assert bool(supervised.any()) and not bool(supervised.all())
+    assert torch.equal(per_rho[8][is_pad[:, 1]], torch.zeros(int(is_pad[:, 1].sum())))
+    assert info["flow_loss"] == temp.mean().item()  # the same fp32 ops as forward: exact
+    assert abs(info["flow_loss"] - temp[supervised].mean().item()) > 1e-6  # not renormalised to supervised rows
+    torch.testing.assert_close(loss.detach(), info["action_loss"] + policy.config.flow_loss_weight * temp.mean(),
+                               rtol=0, atol=1e-6)
