@@ -32,5 +32,8 @@ def register() -> None:
     from . import eval_hooks
 
     eval_hooks.install()  # lerobot-eval: the env's rate must be the rate the history was trained at
+    from . import model_card
+
+    model_card.install()  # the hub card names the paper, the plugin to install, the history and flow supervision
     video_backend.install_log_filter()  # LeRobot's torchcodec fallback warning: one line
     _registered = True

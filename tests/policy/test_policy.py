@@ -258,7 +258,8 @@ def test_push_to_hub_uploads_config_weights_and_processors_without_network(polic
         from pathlib import Path
 
         folder = Path(folder_path)
-        files = {p.name: p.read_text() if p.suffix == ".json" else None for p in folder.iterdir() if p.is_file()}
+        files = {p.name: p.read_text() if p.suffix in (".json", ".md") else None for p in folder.iterdir()
+                 if p.is_file()}
         uploads.append((repo_id, files))
         return type("Commit", (), {"repo_url": type("Url", (), {"url": f"https://hf.co/{repo_id}"})()})()
 
@@ -274,6 +275,13 @@ def test_push_to_hub_uploads_config_weights_and_processors_without_network(polic
     assert {"config.json", "model.safetensors", "train_config.json", "README.md",
             "policy_preprocessor.json", "policy_postprocessor.json"} <= set(files)
     assert json.loads(files["config.json"])["type"] == "temporalflow"
+    # the card names the method, the plugin a loader needs, the history and whether flow supervised the queries
+    card = files["README.md"]
+    assert "## TemporalFlow-VLA" in card and "pip install lerobot_policy_temporalflow==" in card
+    assert "history camera: `observation.images.head` at offsets t-15, t-8 (frames)" in card
+    assert "the offsets count ticks at: 10.0 Hz" in card
+    assert "queries trained with flow labels: yes: robot-surface flow labels for rho = 8, 15, lambda = 1" in card
+    assert "# Model Card for temporalflow" in card  # LeRobot's own card follows
     # Our processor steps are saved by registry name, so loading them needs no trust_remote_code.
     steps = json.loads(files["policy_preprocessor.json"])["steps"]
     ours = [s for s in steps if "temporalflow" in json.dumps(s)]
