@@ -31,7 +31,7 @@ venv: $(VENV)/.installed
 # and some assert on the processes they start); most tests wait on subprocesses, so two keep both CI cores busy.
 TEST_WORKERS ?= 2
 test: venv
-	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=15
 
 quickstart: venv
 	$(PY) examples/quickstart.py

@@ -114,11 +114,13 @@ def build_pi05(size: str, dtype: str):
 def build_temporalflow(size: str, dtype: str, init_from, **kw):
     from lerobot_temporalflow import TemporalFlowConfig, TemporalFlowPolicy
     from lerobot_temporalflow.configuration_temporalflow import CHAR_TOKENIZER
+    from lerobot_temporalflow.tokenization import prompt_budget
 
     inp, out = features()
     cfg = TemporalFlowConfig(model_size=size, dtype=getattr(torch, dtype), device="cpu", push_to_hub=False,
                              chunk_size=16, history_camera=HEAD, tokenizer_name=CHAR_TOKENIZER,
-                             tokenizer_max_length=32, num_inference_steps=2, input_features=inp,
+                             tokenizer_max_length=prompt_budget(["pick up the cube"], STATE_DIM),
+                             num_inference_steps=2, input_features=inp,
                              output_features=out, **kw)
     with default_dtype(dtype):
         policy = lerobot_layout(TemporalFlowPolicy(cfg))

@@ -49,6 +49,7 @@ def build(model_size: str, history_mode: str, history_cache: str, device: str, d
     from lerobot.configs.types import FeatureType, PolicyFeature
 
     from lerobot_temporalflow import TemporalFlowConfig, TemporalFlowPolicy, make_temporalflow_pre_post_processors
+    from lerobot_temporalflow.tokenization import prompt_budget
 
     mem = {} if memory is None else dict(use_visual_memory=True, memory_frames=memory[0], memory_stride=memory[1],
                                          memory_temporal_attention_every=MEM_EVERY[model_size])
@@ -56,7 +57,7 @@ def build(model_size: str, history_mode: str, history_cache: str, device: str, d
         model_size=model_size, history_mode=history_mode, history_cache=history_cache, device=device,
         dtype=getattr(torch, dtype), **mem,
         push_to_hub=False, chunk_size=16, n_action_steps=16, history_camera=HEAD, num_inference_steps=10,
-        tokenizer_max_length=48,
+        tokenizer_max_length=prompt_budget(["push the square"], STATE_DIM),  # the task and any state fit (64)
         input_features={HEAD: PolicyFeature(FeatureType.VISUAL, (3, 224, 224)),
                         WRIST: PolicyFeature(FeatureType.VISUAL, (3, 224, 224)),
                         "observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,))},

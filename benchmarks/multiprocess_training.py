@@ -35,7 +35,7 @@ def train_cmd(root, repo_id, camera, out, *, nproc, batch, steps, seed=1000, ext
               if nproc > 1 else [str(BIN / "lerobot-train")])
     return [*launch, "--policy.type=temporalflow", "--policy.model_size=tiny", f"--dataset.repo_id={repo_id}",
             f"--dataset.root={root}", f"--policy.history_camera={camera}", "--policy.device=cpu",
-            "--policy.push_to_hub=false", "--policy.chunk_size=16", "--policy.tokenizer_max_length=48",
+            "--policy.push_to_hub=false", "--policy.chunk_size=16", "--policy.tokenizer_max_length=64",
             f"--steps={steps}", f"--batch_size={batch}", "--num_workers=0", f"--save_freq={steps}", "--log_freq=1",
             "--env_eval_freq=0", f"--seed={seed}", f"--output_dir={out}", *extra]
 

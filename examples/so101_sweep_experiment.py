@@ -81,7 +81,9 @@ def train_stage(run: Path, train_root: Path, row: str, seed: int, a) -> Path:
         # Relative actions (chunk minus the current joint positions, pi0.5's use_relative_actions): the held posture
         # is then a zero offset and the pan's offsets depend on the phase alone, so the tiny model's budget goes to
         # the part of the task that needs history. With absolute targets pi0.5 stayed 24x above the bound.
-        extra = [*history_flags(mode, memory), "--policy.use_relative_actions=true", f"--policy.optimizer_lr={a.lr}",
+        # Every joint relative, the jaw included (pi0.5 keeps "gripper" absolute by default: relative_exclude_joints).
+        extra = [*history_flags(mode, memory), "--policy.use_relative_actions=true",
+                 "--policy.relative_exclude_joints=[]", f"--policy.optimizer_lr={a.lr}",
                  f"--policy.scheduler_warmup_steps={max(1, a.steps // 15)}",
                  f"--policy.scheduler_decay_steps={a.steps}", "--policy.scheduler_decay_lr=1e-5",
                  f"--save_freq={min(a.save_every, a.steps)}"]
@@ -368,7 +370,7 @@ def main(argv=None):
     p.add_argument("--episodes", type=int, default=40)
     p.add_argument("--heldout-episodes", type=int, default=5)
     p.add_argument("--data-seed", type=int, default=0)
-    p.add_argument("--steps", type=int, default=1200)  # ~20 min per queries row-seed on one core here
+    p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--save-every", type=int, default=250)

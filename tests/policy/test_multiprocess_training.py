@@ -23,7 +23,7 @@ def torchrun_train_cmd(root, out_dir, *extra, steps=3, nproc=2):
         str(VENV_BIN / "torchrun"), "--standalone", f"--nproc_per_node={nproc}", str(VENV_BIN / "lerobot-train"),
         "--policy.type=temporalflow", "--policy.model_size=tiny", "--dataset.repo_id=local/libero_tiny",
         f"--dataset.root={root}", f"--policy.history_camera={IMAGE}", "--policy.device=cpu",
-        "--policy.push_to_hub=false", "--policy.chunk_size=16", "--policy.tokenizer_max_length=48",
+        "--policy.push_to_hub=false", "--policy.chunk_size=16", "--policy.tokenizer_max_length=64",
         f"--steps={steps}", "--batch_size=2", "--num_workers=0", f"--save_freq={steps}", "--log_freq=1",
         "--env_eval_freq=0", f"--output_dir={out_dir}", *extra,
     ]
@@ -97,8 +97,9 @@ def _decoder(rho):
 
 @pytest.mark.parametrize("mode, flow_loss_weight, unused", [
     ("queries", 1.0, LM_HEADS),
-    ("queries", 0.0, LM_HEADS | LAST_VLM_LAYER | _decoder(8) | _decoder(15)),
-    ("q8_only", 0.0, LM_HEADS | LAST_VLM_LAYER | _decoder(8)),
+    # lambda = 0: the decoders are frozen (requires_grad False), so they are not unused trainable parameters
+    ("queries", 0.0, LM_HEADS | LAST_VLM_LAYER),
+    ("q8_only", 0.0, LM_HEADS | LAST_VLM_LAYER),
     ("q15_only", 1.0, LM_HEADS),
     ("multi_frame", 1.0, LM_HEADS | LAST_VLM_LAYER),
     ("none", 1.0, LM_HEADS | LAST_VLM_LAYER),
@@ -109,3 +110,6 @@ def test_parameters_without_gradient_per_configuration(tiny_dataset, mode, flow_
     loss, _ = policy.forward(pre(training_batch(tiny_dataset, policy.config, indices=(3, 20))))
     loss.backward()
     assert {n for n, p in policy.named_parameters() if p.requires_grad and p.grad is None} == unused
+    frozen = {n for n, p in policy.named_parameters() if not p.requires_grad}
+    rhos = policy.config.query_offsets
+    assert frozen == (set().union(*(_decoder(r) for r in rhos)) if flow_loss_weight == 0 else set())

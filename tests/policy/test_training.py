@@ -93,9 +93,9 @@ def test_lerobot_train_cli_refuses_geometric_augmentation_and_its_suggested_flag
 
 
 def test_overfits_one_episode_action_and_flow_losses_fall_by_half(tmp_path):
-    # one short episode, head camera only and a short prompt: the smallest sequence the architecture allows
+    # one short episode, head camera only and the shortest prompt budget that holds its task and state (63 tokens)
     ds = make_dataset(tmp_path / "one", episodes=1, length=20, wrist=False)
-    policy, pre, _ = make_policy_and_processors(ds.meta, tokenizer_max_length=40)
+    policy, pre, _ = make_policy_and_processors(ds.meta, tokenizer_max_length=64)
     batch = pre(training_batch(ds, policy.config, indices=(9, 13, 16, 19)))
     opt = torch.optim.AdamW(policy.parameters(), lr=3e-3)
     policy.train()

@@ -168,7 +168,7 @@ def test_lerobot_make_env_builds_the_sweep_from_its_env_type():
 def test_experiment_runs_every_stage_and_resumes_a_killed_training(tmp_path):
     out = tmp_path / "exp"
     cmd = [sys.executable, str(REPO / "examples" / "so101_sweep_experiment.py"), f"--out={out}", "--rows", "pi05",
-           "queries_l1", "--seeds=1", "--episodes=2", "--heldout-episodes=1", "--steps=4", "--save-every=2",
+           "queries_l1", "--seeds=1", "--episodes=2", "--heldout-episodes=2", "--steps=4", "--save-every=2",
            "--diagnose-frames=8", "--eval-episodes=1", "--eval-length=80", "--quiet", "--nice=0"]
     res = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=1500, cwd=tmp_path)
     assert res.returncode == 0, (res.stdout + res.stderr)[-4000:]
@@ -176,7 +176,7 @@ def test_experiment_runs_every_stage_and_resumes_a_killed_training(tmp_path):
     run = out / "runs" / "queries_l1" / "seed0"
     done = json.loads((run / "done.json").read_text())
     assert set(done["diagnose"]) == {"removed", "swapped", "other_episode"} and done["eval"]["n"] == 1
-    assert done["heldout"]["ambiguous"]["frames"] == 76 and done["heldout"]["tokenizer_max_length"] >= 80
+    assert done["heldout"]["ambiguous"]["frames"] == 152 and done["heldout"]["tokenizer_max_length"] >= 80
     # a training killed after its step-2 checkpoint: the rerun resumes it with lerobot-train --resume and finishes
     ckpts = run / "train" / "checkpoints"
     (ckpts / "last").unlink()
