@@ -47,6 +47,8 @@ import numpy as np  # noqa: E402
 from lerobot_temporalflow.sim.cli_runs import VENV_BIN, run_logged, tiny_train_argv, wilson_interval  # noqa: E402
 from lerobot_temporalflow.sim.so101_runs import history_flags  # noqa: E402
 
+REPO = Path(__file__).resolve().parents[1]
+
 # name -> (history_mode, flow_loss_weight or None, MEM (frames, stride) or None)
 # In the order they train: the comparison the experiment is about (pi0.5, lambda = 1, lambda = 0) first, so a
 # partial table already answers it.
@@ -127,11 +129,22 @@ def eval_stage(run: Path, ckpt: Path, a) -> dict:
     return {"successes": sum(succ), "n": len(succ)}
 
 
+def kept_result(a, row: str, seed: int) -> Path | None:
+    """Where a finished row-seed's result is kept across machines and sessions (--results), or None."""
+    return Path(a.results) / f"{row}_seed{seed}.json" if a.results else None
+
+
 def row_seed(root: Path, row: str, seed: int, a) -> dict:
     run = root / "runs" / row / f"seed{seed}"
     done = run / "done.json"
-    if done.is_file():
-        return json.loads(done.read_text())
+    kept = kept_result(a, row, seed)
+    for path in (done, kept):
+        if path is not None and path.is_file():
+            result = json.loads(path.read_text())
+            if (result["steps"], result["batch_size"]) == (a.steps, a.batch_size):
+                return result
+            print(f"{path}: measured at {result['steps']} steps x batch {result['batch_size']}, not "
+                  f"{a.steps} x {a.batch_size}: measuring again", flush=True)
     run.mkdir(parents=True, exist_ok=True)
     times = {}
     t = time.perf_counter()
@@ -150,6 +163,9 @@ def row_seed(root: Path, row: str, seed: int, a) -> dict:
                            for rho, f in diag.get("flow", {}).items() if "epe_px" in f},
               "eval": ev, "seconds": times}
     done.write_text(json.dumps(result, indent=1))
+    if kept is not None:  # the table's numbers and the per-frame losses (the paired comparison with the bound)
+        kept.parent.mkdir(parents=True, exist_ok=True)
+        kept.write_text(json.dumps(result, indent=1))
     amb, other = heldout["ambiguous"], heldout["other"]
     print(f"[{time.strftime('%H:%M:%S')}] {row} seed {seed} done: flow-matching loss ambiguous "
           f"{amb['flow_matching_loss']:.4f} (single-frame bound {amb['flow_matching_bound']:.4f}), other "
@@ -226,8 +242,14 @@ def pct(values) -> str:
     return f"{v.mean():+.1f} ± {half:.1f} %"
 
 
-def table(root: Path) -> str:
-    done = [json.loads(p.read_text()) for p in sorted((root / "runs").glob("*/seed*/done.json"))]
+def table(root: Path, results: Path | None = None) -> str:
+    found = {(d["row"], d["seed"]): d for d in map(lambda p: json.loads(p.read_text()),
+                                                    sorted((root / "runs").glob("*/seed*/done.json")))}
+    if results is not None and Path(results).is_dir():  # kept results of other machines / sessions
+        for p in sorted(Path(results).glob("*_seed*.json")):
+            d = json.loads(p.read_text())
+            found.setdefault((d["row"], d["seed"]), d)
+    done = list(found.values())
     if not done:
         return "no row-seed has finished yet"
     h = done[0]["heldout"]
@@ -378,6 +400,8 @@ def main(argv=None):
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--eval-length", type=int, default=120)
     p.add_argument("--eval-seed", type=int, default=100_000)
+    p.add_argument("--results", default=str(REPO / "docs" / "history_task_runs"),
+                   help="finished row-seeds are kept here (and skipped from here); '' to keep nothing")
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--nice", type=int, default=10)
     p.add_argument("--quiet", action="store_true")
@@ -387,7 +411,7 @@ def main(argv=None):
     a = p.parse_args(argv)
     root = a.out.resolve()
     if a.table:
-        print(table(root))
+        print(table(root, a.results or None))
         return None
     if a.picture:
         print(picture(root, a.picture))
@@ -396,7 +420,7 @@ def main(argv=None):
     order = [(row, seed) for seed in range(a.seeds) for row in a.rows]  # every row's seed 0 first
     with ThreadPoolExecutor(max_workers=a.jobs) as pool:
         results = list(pool.map(lambda rs: row_seed(root, rs[0], rs[1], a), order))
-    text = table(root)
+    text = table(root, a.results or None)
     (root / "table.md").write_text(text + "\n")
     print(text)
     return results

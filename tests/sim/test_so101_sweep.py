@@ -169,7 +169,8 @@ def test_experiment_runs_every_stage_and_resumes_a_killed_training(tmp_path):
     out = tmp_path / "exp"
     cmd = [sys.executable, str(REPO / "examples" / "so101_sweep_experiment.py"), f"--out={out}", "--rows", "pi05",
            "queries_l1", "--seeds=1", "--episodes=2", "--heldout-episodes=2", "--steps=4", "--save-every=2",
-           "--diagnose-frames=8", "--eval-episodes=1", "--eval-length=80", "--quiet", "--nice=0"]
+           "--diagnose-frames=8", "--eval-episodes=1", "--eval-length=80", "--quiet", "--nice=0",
+           f"--results={tmp_path / 'kept'}"]
     res = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=1500, cwd=tmp_path)
     assert res.returncode == 0, (res.stdout + res.stderr)[-4000:]
     assert "| pi05 | 1 |" in res.stdout and "| queries_l1 | 1 |" in res.stdout
@@ -198,9 +199,12 @@ def test_experiment_runs_every_stage_and_resumes_a_killed_training(tmp_path):
     assert [r["step"] for r in parse_train_losses(logs[1])] == [3, 4]  # resumed after step 2, not restarted
     assert json.loads((ckpts / "last" / "training_state" / "training_step.json").read_text())["step"] == 4
     assert (run / "done.json").is_file()
-    # the table command reprints what finished
-    res = subprocess.run([*cmd[:3], "--table"], env=_env(), capture_output=True, text=True, timeout=120, cwd=tmp_path)
-    assert "| queries_l1 | 1 |" in res.stdout
+    # the table command reprints what finished, also on another machine from the kept results alone
+    kept = json.loads((tmp_path / "kept" / "queries_l1_seed0.json").read_text())
+    assert kept["steps"] == 4 and kept["heldout"]["ambiguous"]["frames"] == 152
+    res = subprocess.run([*cmd[:2], f"--out={tmp_path / 'elsewhere'}", "--table", f"--results={tmp_path / 'kept'}"],
+                         env=_env(), capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert "| pi05 | 1 |" in res.stdout and "| queries_l1 | 1 |" in res.stdout, res.stdout + res.stderr
 
 
 def test_flow_matching_bound_is_the_bayes_velocity_loss_of_a_twin_group():
