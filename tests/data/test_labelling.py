@@ -234,9 +234,12 @@ def test_a_worker_that_dies_stops_the_run_naming_its_episode_and_keeps_the_rest(
     parts = dataset_copy / "temporal_flow" / "parts"
     assert (parts / "episode_000000.npz").is_file() and not (parts / "episode_000001.npz").exists()
     assert _temp_files(dataset_copy) == []
+    # the other worker may or may not have finished episode 2 before the death was seen (a loaded machine)
+    kept = len(list(parts.glob("episode_*.npz")))
+    assert kept in (1, 2)
     monkeypatch.undo()
     s = label_dataset(dataset_copy, LIBERO_YAML, num_workers=2, progress=False)  # the resume
-    assert s.labelled_episodes == 2
+    assert s.labelled_episodes == 3 - kept  # exactly the episodes that were missing
     ref, got = _arrays(labelled_reference[0]), _arrays(dataset_copy)
     assert all(np.array_equal(ref[k], got[k]) for k in ref)
 

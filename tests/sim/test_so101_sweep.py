@@ -187,6 +187,7 @@ def test_experiment_runs_every_stage_and_resumes_a_killed_training(tmp_path):
     shutil.rmtree(ckpts / "000004")
     for name in ("done.json", "heldout.json"):
         (run / name).unlink()
+    (tmp_path / "kept" / "queries_l1_seed0.json").unlink()  # else the kept result would be taken as finished
     shutil.rmtree(run / "diagnose")
     shutil.rmtree(run / "eval")
     res = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=1500, cwd=tmp_path)
