@@ -508,9 +508,7 @@ def _open_label_lookup(config: TemporalFlowConfig, dataset_meta):
             f"{flow_key(config.query_offsets[0])!r} features nor a label sidecar. Run `lerobot-temporalflow-label` "
             "on it, or set --policy.flow_loss_weight=0 (the '2Q w/o flow' ablation)."
         )
-    emb = store.manifest.get("embodiment") or {}
-    _check_label_camera(emb.get("camera_key") or (emb.get("config") or {}).get("camera_key"), emb.get("name"),
-                        f"{store.dir}/manifest.json", config, dataset_meta)
+    _check_label_camera(store.camera_key, store.embodiment_name, f"{store.dir}/manifest.json", config, dataset_meta)
     return SidecarLabels(store, dataset_meta, config.query_offsets)
 
 

@@ -100,9 +100,8 @@ def materialize_flow_labels(dataset, output_dir, repo_id: str | None = None):
         feats[flow_key(r)] = (np.asarray(arrays[f"flow_{r}"], dtype=np.float32), dict(spec[flow_key(r)]))
         feats[flow_mask_key(r)] = (np.asarray(arrays[f"mask_{r}"], dtype=np.float32), dict(spec[flow_mask_key(r)]))
     out = add_features(wrapped.dataset, feats, output_dir=output_dir, repo_id=repo_id)
-    emb = wrapped.store.manifest.get("embodiment") or {}
-    write_label_provenance(out.root, emb.get("camera_key") or (emb.get("config") or {}).get("camera_key"),
-                           emb.get("name"), wrapped.intervals, source=str(wrapped.store.dir))
+    write_label_provenance(out.root, wrapped.store.camera_key, wrapped.store.embodiment_name, wrapped.intervals,
+                           source=str(wrapped.store.dir))
     return out
 
 

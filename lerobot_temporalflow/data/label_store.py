@@ -337,6 +337,16 @@ class LabelStore:
     def num_frames(self) -> int:
         return int(self.manifest["total_frames"])
 
+    @property
+    def camera_key(self) -> str | None:
+        """The dataset camera the labels were computed for (the embodiment's camera.key), or None if unrecorded."""
+        emb = self.manifest.get("embodiment") or {}
+        return emb.get("camera_key") or (emb.get("config") or {}).get("camera_key")
+
+    @property
+    def embodiment_name(self) -> str | None:
+        return (self.manifest.get("embodiment") or {}).get("name")
+
     @classmethod
     def open(cls, dataset_root) -> "LabelStore":
         d = Path(dataset_root) / STORE_DIR

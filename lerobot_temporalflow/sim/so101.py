@@ -53,12 +53,20 @@ ACTION_NAMES = ["dx", "dy", "dz", "grasp"]
 RECORDING_META = "meta/so101_recording.json"
 
 
-def dataset_features(height: int = IMAGE_SIZE, width: int = IMAGE_SIZE) -> dict:
+def front_camera_features(height: int, width: int, state_names: list[str], action_names: list[str]) -> dict:
+    """The features every SO-101 sim recording shares: the front camera, state, action and the labels' joint angles
+    (``labels.joint_pos``, outside ``observation.*``)."""
     return {
         CAMERA_KEY: {"dtype": "image", "shape": (height, width, 3), "names": ["height", "width", "channels"]},
-        "observation.state": {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": STATE_NAMES},
-        "action": {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": ACTION_NAMES},
+        "observation.state": {"dtype": "float32", "shape": (len(state_names),), "names": list(state_names)},
+        "action": {"dtype": "float32", "shape": (len(action_names),), "names": list(action_names)},
         "labels.joint_pos": {"dtype": "float32", "shape": (len(JOINT_NAMES),), "names": list(JOINT_NAMES)},
+    }
+
+
+def dataset_features(height: int = IMAGE_SIZE, width: int = IMAGE_SIZE) -> dict:
+    return {
+        **front_camera_features(height, width, STATE_NAMES, ACTION_NAMES),
         "labels.block_pos": {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
         "labels.goal_pos": {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
         "labels.phase": {"dtype": "int64", "shape": (1,), "names": ["phase"]},

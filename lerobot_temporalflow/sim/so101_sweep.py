@@ -221,11 +221,10 @@ class SO101SweepEnvConfig(EnvConfig):
 
 # ----------------------------------------------------------------------------------------------- recording
 def dataset_features(height: int = IMAGE_SIZE, width: int = IMAGE_SIZE) -> dict:
+    from lerobot_temporalflow.sim.so101 import front_camera_features
+
     return {
-        CAMERA_KEY: {"dtype": "image", "shape": (height, width, 3), "names": ["height", "width", "channels"]},
-        "observation.state": {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": STATE_NAMES},
-        "action": {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": ACTION_NAMES},
-        "labels.joint_pos": {"dtype": "float32", "shape": (len(JOINT_NAMES),), "names": list(JOINT_NAMES)},
+        **front_camera_features(height, width, STATE_NAMES, ACTION_NAMES),
         "labels.stroke": {"dtype": "int64", "shape": (1,), "names": ["stroke"]},
         "labels.pose_index": {"dtype": "int64", "shape": (1,), "names": ["k"]},
         "labels.direction": {"dtype": "int64", "shape": (1,), "names": ["direction"]},
