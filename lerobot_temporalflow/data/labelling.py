@@ -158,8 +158,15 @@ def _label_episode(task):
     return ep, hi - lo, time.perf_counter() - t0
 
 
+WORKER_COMM = "label-worker"  # a labelling worker's command name (`ps`, `top`; Linux's comm, 15 characters at most)
+
+
 def _worker_main(conn, inherited):
     """A labelling process: episodes in over its pipe, (episode, frames, seconds) or the exception back."""
+    try:  # a forked worker would otherwise carry the CLI's name, like the short-lived helpers start-up forks
+        Path("/proc/self/comm").write_text(WORKER_COMM)
+    except OSError:
+        pass
     for c in inherited:  # the parent's ends of the pipes forked into this child: closed, so EOF means "parent gone"
         c.close()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it stops the workers itself

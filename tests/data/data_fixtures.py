@@ -93,6 +93,26 @@ def forked_children(pid, comm_prefix=None) -> list[int]:
     return out
 
 
+def live_processes_named(prefix: str, wait_s: float = 15) -> list[int]:
+    """The pids whose command name starts with `prefix` and that are still alive (not zombies: a killed orphan is
+    reparented to PID 1, which in a container may never reap it), after waiting up to `wait_s` for them to go
+    (SIGKILL lands asynchronously)."""
+    deadline = time.time() + wait_s
+    while True:
+        alive = []
+        for entry in os.listdir("/proc"):
+            if entry.isdigit() and (_comm(int(entry)) or "").startswith(prefix):
+                try:
+                    state = open(f"/proc/{entry}/stat").read().rsplit(")", 1)[1].split()[0]
+                except OSError:
+                    continue
+                if state not in ("Z", "X"):
+                    alive.append(int(entry))
+        if not alive or time.time() > deadline:
+            return alive
+        time.sleep(0.1)
+
+
 def kill_first_child(proc, comm_prefix=None, deadline_s: float = 300, mid_run: bool = False) -> int | None:
     """SIGKILL the first of forked_children(proc.pid, comm_prefix) to appear while `proc` runs; its pid, or None
     after `deadline_s` (start-up alone takes minutes on a loaded 2-core machine). mid_run: only a child that has

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from data_fixtures import LIBERO_YAML, kill_first_child
+from data_fixtures import LIBERO_YAML, kill_first_child, live_processes_named
 
 from lerobot_temporalflow.data.datatrove_executor import TASK_COMM, label_with_datatrove
 from lerobot_temporalflow.data.label_store import LabelStore
@@ -123,8 +123,7 @@ def test_cli_one_killed_task_stops_the_run_then_resumes(labelled_reference, data
     assert len(line) == 1 and re.search(rf"datatrove task [0-2] \(pid {killed}\) was killed by SIGKILL .* run the same "
                                         rf"command again to resume", line[0]), err[-3000:]
     assert not (dataset_copy / "temporal_flow" / "manifest.json").exists()
-    assert not [p for p in Path("/proc").glob("[0-9]*/comm")  # no task outlived the run (orphans go to init)
-                if p.is_file() and p.read_text(errors="ignore").startswith(TASK_COMM)]
+    assert not live_processes_named(TASK_COMM)  # no task outlived the run (orphans go to init)
     res = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
     _same_sidecar(labelled_reference[0], dataset_copy)
@@ -154,8 +153,7 @@ def test_cli_task_killed_mid_run_with_one_worker_exits_2_naming_it(dataset_copy)
     assert re.fullmatch(rf"lerobot-temporalflow-label: error: datatrove task ([0-2]) \(pid {killed}\) was killed by "
                         rf"SIGKILL .* run the same command again to resume\. The task's log: .*task_0000\1\.log",
                         line[0]), line[0]
-    assert not [p for p in Path("/proc").glob("[0-9]*/comm")  # no task, nor its Manager, outlived the run
-                if p.is_file() and p.read_text(errors="ignore").startswith(TASK_COMM)]
+    assert not live_processes_named(TASK_COMM)  # no task, nor its Manager, outlived the run
 
 
 @pytest.mark.slow

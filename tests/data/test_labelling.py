@@ -15,7 +15,7 @@ from data_fixtures import EPISODE_LENGTHS, LIBERO_YAML, REPO, kill_first_child, 
 
 from lerobot_temporalflow.data.embodiment import Embodiment, EmbodimentError
 from lerobot_temporalflow.data.label_store import LabelStore, read_columns
-from lerobot_temporalflow.data.labelling import label_dataset, merge_parts
+from lerobot_temporalflow.data.labelling import WORKER_COMM, label_dataset, merge_parts
 from lerobot_temporalflow.flow import label_sequence
 
 
@@ -251,7 +251,7 @@ def test_cli_worker_sigkilled_mid_episode_exits_2_with_one_line(dataset_copy):
     exe = [str(LABEL_CLI)] if LABEL_CLI.exists() else [sys.executable, "-m", "lerobot_temporalflow.data.label_cli"]
     proc = subprocess.Popen([*exe, str(dataset_copy), str(LIBERO_YAML), "--num-workers", "2", "--no-progress"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    killed = kill_first_child(proc)
+    killed = kill_first_child(proc, comm_prefix=WORKER_COMM)  # a worker, not a helper program forked at start-up
     assert killed is not None, "no worker process appeared"
     kids = [killed]
     out, err = proc.communicate(timeout=120)  # the old Pool hung here forever
