@@ -24,7 +24,7 @@ from __future__ import annotations
 import logging
 from collections import OrderedDict, deque
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from threading import Lock
 
 import numpy as np
@@ -41,6 +41,7 @@ from .history_wire import (
     history_pad_key,
     source_step,
 )
+from .tls import TLSConfig, TLSSetupError, endpoint_host, file_tls, is_loopback, write_zenoh_config
 
 logger = logging.getLogger(__name__)
 
@@ -48,11 +49,35 @@ logger = logging.getLogger(__name__)
 @InferenceEngineConfig.register_subclass("temporalflow_remote")
 @dataclass
 class TemporalFlowRemoteConfig(RemoteInferenceConfig):
-    """``--inference.type=remote`` (same flags) whose requests carry the history camera's past frames."""
+    """``--inference.type=remote`` (same flags) whose requests carry the history camera's past frames, plus
+    ``--inference.tls.*`` (inference/tls.py): the robot's certificate and key and the lab CA, for a ``tls/``
+    endpoint."""
+
+    tls: TLSConfig = field(default_factory=TLSConfig)
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        self.tls.check("robot", "--inference.tls")
+        proto, host = endpoint_host(self.endpoint)
+        file_has_tls = bool(file_tls(self.zenoh_config_path).get("root_ca_certificate"))
+        if proto == "tls" and not (self.tls.enabled or file_has_tls):
+            raise TLSSetupError(f"--inference.endpoint={self.endpoint} is TLS: pass --inference.tls.ca (the lab's "
+                                "ca.pem) and, for mutual TLS, --inference.tls.certificate/--inference.tls.private_key")
+        if proto != "tls" and self.tls.enabled:
+            raise TLSSetupError(f"--inference.tls.* is set but --inference.endpoint={self.endpoint} is plain {proto}: "
+                                f"use tls/{host}:<port>")
+        if proto != "tls" and not is_loopback(host):
+            logger.warning("--inference.endpoint=%s is plain %s off this machine: camera frames and actions cross "
+                           "the network unencrypted (see the README's Deploy section for TLS)", self.endpoint, proto)
         install_rollout_hook()  # selecting this type is what makes lerobot-rollout build our client/engine
+
+    def for_transport(self) -> TemporalFlowRemoteConfig:
+        """This config with the TLS flags written into the Zenoh config file LeRobot's client loads."""
+        if not self.tls.enabled:
+            return self
+        path = write_zenoh_config(self.tls.zenoh_settings("robot"), self.zenoh_config_path,
+                                  "--inference.zenoh_config_path")
+        return replace(self, zenoh_config_path=path, tls=TLSConfig())
 
 
 def history_layout(features) -> tuple[str, tuple[int, ...]] | None:
@@ -123,6 +148,23 @@ class RobotSideHistory:
 class TemporalFlowRemoteClient(RemoteClient):
     """A RemoteClient whose ``capabilities`` are the robot-facing contract (without the history features) and
     whose admission and requests carry the full one (``wire_capabilities``)."""
+
+    @classmethod
+    def connect(cls, config: RemoteInferenceConfig) -> TemporalFlowRemoteClient:
+        """LeRobot's connect, with ``--inference.tls.*`` in the Zenoh config it loads. Over TLS a refused handshake
+        (no, another CA's or an expired certificate; a host name not in the server's certificate) reaches LeRobot
+        as a connection timeout: the error then says what to check."""
+        transport_config = config.for_transport() if isinstance(config, TemporalFlowRemoteConfig) else config
+        try:
+            return super().connect(transport_config)
+        except ConnectionError as e:
+            if isinstance(config, TemporalFlowRemoteConfig) and config.tls.enabled:
+                mine = config.tls.certificate or "a robot certificate (none given)"
+                raise ConnectionError(
+                    f"{e} Over TLS, a refused handshake looks the same: the host in {config.endpoint} must be one "
+                    f"of the server certificate's names (--server-host), and {mine} must be signed by the CA the "
+                    "server trusts and in date (the server requires one unless --tls.mutual=false).") from e
+            raise
 
     def __init__(self, transport, config, descriptor: dict) -> None:
         super().__init__(transport, config, descriptor)

@@ -12,35 +12,59 @@ The flags are LeRobot's ``ServerConfig`` (``--deployment``, ``--model.*``, ``--e
    (inference/remote_client.py) sends them. Any other checkpoint is served exactly as ``lerobot-policy-server``
    would serve it.
 2. With no ``--zenoh.*`` endpoint at all (LeRobot's server then refuses to start), the server listens on
-   ``tcp/127.0.0.1:7447`` only: reachable from this machine, not from the network. See the README's Deploy section
-   for exposing it (an SSH tunnel, or a Zenoh router with TLS and access control via ``--zenoh.config_file``).
+   ``tcp/127.0.0.1:7447`` only: reachable from this machine, not from the network.
+3. ``--tls.certificate/--tls.private_key/--tls.ca`` (inference/tls.py; ``lerobot-temporalflow-certs`` makes the
+   files) serve on ``tls/`` endpoints with mutual TLS, merged into ``--zenoh.config_file`` when one is given. A
+   non-loopback endpoint without mutual TLS is refused unless ``--insecure`` (tls.check_endpoints).
 
 Nothing executable travels: the transport is LeRobot's (msgpack with size limits, no pickle).
 """
 
 import logging
+import sys
 from collections.abc import Callable
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import cast
 
 from lerobot.configs import parser
 from lerobot.remote_inference import ServerConfig
 
 from .history_wire import history_feature_specs
+from .tls import TLSConfig, TLSSetupError, check_endpoints, file_tls, write_zenoh_config
 
 logger = logging.getLogger(__name__)
 
 DEFAULT_LISTEN_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_TLS_LISTEN_ENDPOINT = "tls/127.0.0.1:7447"
 
 
 @dataclass
 class TemporalFlowServerConfig(ServerConfig):
-    """LeRobot's ServerConfig; only the Zenoh default differs (localhost listen when no endpoint is given)."""
+    """LeRobot's ServerConfig with a localhost listen when no endpoint is given, plus TLS (``--tls.*``) and the
+    explicit ``--insecure`` that a non-loopback endpoint without mutual TLS needs."""
+
+    tls: TLSConfig = field(default_factory=TLSConfig)
+    insecure: bool = False
 
     def __post_init__(self) -> None:
         if not self.zenoh.connect_endpoints and not self.zenoh.listen_endpoints:
-            self.zenoh.listen_endpoints = [DEFAULT_LISTEN_ENDPOINT]
+            self.zenoh.listen_endpoints = [DEFAULT_TLS_LISTEN_ENDPOINT if self.tls.enabled else DEFAULT_LISTEN_ENDPOINT]
         super().__post_init__()
+        self.tls.check("server", "--tls")
+
+
+def secure_transport(cfg: TemporalFlowServerConfig) -> TemporalFlowServerConfig:
+    """``cfg`` with the TLS flags written into the Zenoh config file LeRobot's transport loads, after the exposure
+    rule (tls.check_endpoints) has passed on the merged settings (flags and ``--zenoh.config_file`` alike)."""
+    config_file = cfg.zenoh.config_file
+    if cfg.tls.enabled:
+        config_file = write_zenoh_config(cfg.tls.zenoh_settings("server"), cfg.zenoh.config_file,
+                                         "--zenoh.config_file")
+    check_endpoints(cfg.zenoh.listen_endpoints, cfg.zenoh.connect_endpoints, file_tls(config_file), cfg.insecure)
+    if cfg.insecure:
+        logger.warning("lerobot-temporalflow-serve: --insecure: endpoints %s are served as given, without the "
+                       "mutual-TLS requirement", cfg.zenoh.listen_endpoints + cfg.zenoh.connect_endpoints)
+    return replace(cfg, zenoh=replace(cfg.zenoh, config_file=config_file))
 
 
 def as_server_config(cfg: ServerConfig) -> ServerConfig:
@@ -99,8 +123,10 @@ def serve(cfg: TemporalFlowServerConfig) -> None:
     from lerobot.utils.utils import init_logging
 
     init_logging(console_level=cfg.log_level)  # LeRobot's serve() re-initializes it the same way
-    logger.info("lerobot-temporalflow-serve: zenoh mode=%s listen=%s connect=%s", cfg.zenoh.mode,
-                cfg.zenoh.listen_endpoints, cfg.zenoh.connect_endpoints)
+    cfg = secure_transport(cfg)
+    logger.info("lerobot-temporalflow-serve: zenoh mode=%s listen=%s connect=%s tls=%s", cfg.zenoh.mode,
+                cfg.zenoh.listen_endpoints, cfg.zenoh.connect_endpoints,
+                ("mutual" if cfg.tls.mutual else "server-only") if cfg.tls.enabled else "off")
     lerobot_policy_server.serve(declare_history_features(as_server_config(cfg)))
 
 
@@ -109,7 +135,15 @@ def main() -> None:
     from lerobot.utils.import_utils import register_third_party_plugins
 
     register_third_party_plugins()
-    cast(Callable[[], None], serve)()
+    try:
+        cast(Callable[[], None], serve)()
+    except Exception as e:  # a TLS file or the exposure rule (draccus wraps __post_init__'s): one line, no socket
+        cause = e
+        while cause is not None and not isinstance(cause, TLSSetupError):
+            cause = cause.__cause__
+        if cause is None:
+            raise
+        sys.exit(f"lerobot-temporalflow-serve: error: {cause}")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,542 @@
+"""Remote serving across machines, on loopback: mutual TLS (lerobot-temporalflow-certs + --tls.*), the exposure
+rule, and the faults the robot side must survive (server killed and restarted, slow, a reply that never comes).
+
+Every server runs through its real console script (or, for the injected delay, the same ``main`` under a wrapper
+that slows LeRobot's PolicyRunner.predict). Chunks are compared bitwise with a local PolicyRunner, as in
+test_remote.py, whose loopback test holds plain TCP to the same reference: equal here means equal to TCP.
+
+The behaviour on a fault is LeRobot's own remote engine's (lerobot/remote_inference/engine.py, single-use, "never
+reconnect or resume after a fault"): when chunks stop, the robot plays what it holds, then the engine latches one
+fault ("Action request deadline exceeded" / "action starvation grace expired"), dispatch stops and lerobot-rollout
+holds the robot and ends. A restarted server is a new session with a new engine, whose history starts empty.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from tests.inference.test_remote import (
+    BIN,
+    DEPLOYMENT,
+    ENV,
+    FPS,
+    HEAD,
+    SEMANTICS,
+    Server,
+    action_feature,
+    free_port,
+    history_of,
+    reference_chunk,
+    remote_rollout_args,
+    robot_features,
+    rollout,
+    save_checkpoint,
+    scene_frame,
+    scene_steps,
+    server_args,
+)
+
+OFFSETS = (15, 8)
+
+
+# Certificates ---------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory) -> Path:
+    """The lab's certificates through the console script, plus the hostile ones a test needs."""
+    from lerobot_temporalflow.inference import certs
+
+    out = tmp_path_factory.mktemp("tls") / "certs"
+    res = subprocess.run([str(BIN / "lerobot-temporalflow-certs"), "--out", str(out), "--server-host", "127.0.0.1",
+                          "--server-host", "localhost", "--robot", "robot"], capture_output=True, text=True, env=ENV,
+                         timeout=60)
+    assert res.returncode == 0, res.stderr
+    ca = certs.load_ca(out)
+    long_ago = dt.datetime(2020, 1, 1, tzinfo=dt.timezone.utc)
+    certs.write_pair(out, "expired", certs.issue(ca, "expired", server=False, not_before=long_ago,
+                                                 not_after=long_ago + dt.timedelta(days=30)))
+    rogue = certs.make_ca("someone else's CA")
+    certs.write_pair(out, "rogue_ca", rogue)
+    certs.write_pair(out, "self_signed", certs.issue(rogue, "robot", server=False))
+    return out
+
+
+def test_certs_cli_makes_a_verifiable_lab_and_never_overwrites(lab, tmp_path):
+    from cryptography import x509
+    from cryptography.x509.oid import ExtendedKeyUsageOID
+
+    load = lambda name: x509.load_pem_x509_certificate((lab / name).read_bytes())  # noqa: E731
+    ca, server, robot = load("ca.pem"), load("server.pem"), load("robot.pem")
+    server.verify_directly_issued_by(ca)
+    robot.verify_directly_issued_by(ca)
+    with pytest.raises(ValueError):
+        load("self_signed.pem").verify_directly_issued_by(ca)
+    assert ca.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
+    sans = server.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert [str(ip) for ip in sans.get_values_for_type(x509.IPAddress)] == ["127.0.0.1"]
+    assert sans.get_values_for_type(x509.DNSName) == ["localhost"]
+    eku = lambda c: list(c.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value)  # noqa: E731
+    assert eku(server) == [ExtendedKeyUsageOID.SERVER_AUTH] and eku(robot) == [ExtendedKeyUsageOID.CLIENT_AUTH]
+    for key in ("ca.key", "server.key", "robot.key"):
+        assert (lab / key).stat().st_mode & 0o777 == 0o600, key
+    assert (robot.not_valid_after_utc - robot.not_valid_before_utc).days == 365
+
+    exe = str(BIN / "lerobot-temporalflow-certs")
+    before = {p.name: p.read_bytes() for p in lab.iterdir()}
+    res = subprocess.run([exe, "--out", str(lab), "--server-host", "x"], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and res.stderr.startswith("lerobot-temporalflow-certs: error: ") and \
+        "never overwritten" in res.stderr, res.stderr
+    assert {p.name: p.read_bytes() for p in lab.iterdir()} == before  # nothing touched
+    res = subprocess.run([exe, "--out", str(lab), "--add-robot", "arm2"], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    load("arm2.pem").verify_directly_issued_by(ca)
+    res = subprocess.run([exe, "--out", str(tmp_path / "new")], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "--server-host is required" in res.stderr
+    assert not (tmp_path / "new").exists()
+
+
+# Refusals before any socket opens -------------------------------------------------------------------------------
+def _serve_fails(checkpoint, *extra, timeout=120) -> str:
+    args = [a for a in server_args(checkpoint, 1) if not a.startswith("--zenoh")]
+    res = subprocess.run([str(BIN / "lerobot-temporalflow-serve"), *args, *extra], capture_output=True, text=True,
+                         env=ENV, timeout=timeout)
+    assert res.returncode != 0, res.stdout + res.stderr
+    assert "Policy server ready" not in res.stdout + res.stderr
+    lines = [ln for ln in res.stderr.splitlines() if ln.startswith("lerobot-temporalflow-serve: error: ")]
+    assert len(lines) == 1 and "Traceback" not in res.stderr, res.stderr[-3000:]
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tiny_dataset, tmp_path_factory):
+    return save_checkpoint(tiny_dataset.meta, tmp_path_factory.mktemp("remote_tls") / "pretrained_model")
+
+
+def _refusal(checkpoint, *extra) -> str:
+    """What the server's config + exposure rule refuse, in process (the console script's path: its main prints the
+    same message as one line, checked twice below)."""
+    import draccus
+
+    from lerobot_temporalflow.inference.remote_server import TemporalFlowServerConfig, secure_transport
+    from lerobot_temporalflow.inference.tls import TLSSetupError
+
+    args = [a for a in server_args(checkpoint, 1) if not a.startswith("--zenoh")]
+    try:
+        secure_transport(draccus.parse(TemporalFlowServerConfig, args=[*args, *extra]))
+    except Exception as e:  # noqa: BLE001 - draccus wraps __post_init__'s error
+        cause = e
+        while cause is not None and not isinstance(cause, TLSSetupError):
+            cause = cause.__cause__
+        assert cause is not None, repr(e)
+        return str(cause)
+    raise AssertionError(f"{extra} was accepted")
+
+
+def test_serve_refuses_a_network_endpoint_without_mutual_tls_and_bad_tls_files(checkpoint, lab):
+    tls = [f"--tls.ca={lab / 'ca.pem'}", f"--tls.certificate={lab / 'server.pem'}",
+           f"--tls.private_key={lab / 'server.key'}"]
+    line = _serve_fails(checkpoint, "--zenoh.listen_endpoints=[tcp/0.0.0.0:7447]")  # the console script
+    assert "refusing tcp/0.0.0.0:7447 without TLS" in line and "lerobot-temporalflow-certs" in line and \
+        "--insecure" in line and "SSH tunnel" in line, line
+    line = _serve_fails(checkpoint, f"--tls.ca={lab / 'nope.pem'}", *tls[1:])
+    assert line == f"lerobot-temporalflow-serve: error: --tls.ca {lab / 'nope.pem'}: cannot read it (No such file or " \
+                   "directory)", line
+    msg = _refusal(checkpoint, *tls, "--tls.mutual=false", "--zenoh.listen_endpoints=[tls/10.0.0.5:7447]")
+    assert "without client certificates (--tls.mutual=false)" in msg, msg
+    msg = _refusal(checkpoint, *tls, "--zenoh.listen_endpoints=[tcp/127.0.0.1:7447]")
+    assert "is plain tcp while TLS is configured" in msg, msg
+    msg = _refusal(checkpoint, "--zenoh.listen_endpoints=[tls/127.0.0.1:7447]")
+    assert "is TLS but no certificate is set" in msg, msg
+    msg = _refusal(checkpoint, *tls[:2], f"--tls.private_key={lab / 'robot.key'}")
+    assert msg == f"--tls.private_key {lab / 'robot.key'} is not the key of --tls.certificate {lab / 'server.pem'}"
+    msg = _refusal(checkpoint, f"--tls.ca={lab / 'rogue_ca.pem'}", *tls[1:])
+    assert f"is not signed by --tls.ca {lab / 'rogue_ca.pem'}" in msg, msg
+    msg = _refusal(checkpoint, *tls[1:])
+    assert msg.startswith("--tls.ca is required with TLS"), msg
+    msg = _refusal(checkpoint, f"--tls.ca={lab / 'ca.pem'}", f"--tls.certificate={lab / 'expired.pem'}",
+                   f"--tls.private_key={lab / 'expired.key'}")
+    assert "expired.pem is valid from 2020-01-01" in msg, msg
+
+    import draccus
+
+    from lerobot_temporalflow.inference.remote_server import TemporalFlowServerConfig, secure_transport
+
+    args = [a for a in server_args(checkpoint, 1) if not a.startswith("--zenoh")]
+    served = secure_transport(draccus.parse(TemporalFlowServerConfig, args=[*args, *tls]))
+    assert served.zenoh.listen_endpoints == ["tls/127.0.0.1:7447"]  # TLS flags alone: the loopback TLS default
+    insecure = secure_transport(draccus.parse(TemporalFlowServerConfig, args=[
+        *args, "--insecure=true", "--zenoh.listen_endpoints=[tcp/0.0.0.0:7447]"]))
+    assert insecure.zenoh.listen_endpoints == ["tcp/0.0.0.0:7447"]  # the explicit opt-out
+
+
+def test_exposure_rule_and_the_zenoh_file_the_flags_write(lab, tmp_path):
+    import json
+
+    import zenoh
+
+    from lerobot_temporalflow.inference.tls import TLSConfig, TLSSetupError, check_endpoints, file_tls, \
+        write_zenoh_config
+
+    check_endpoints(["tcp/127.0.0.1:7447", "tcp/[::1]:7447", "tcp/localhost:1"], [], {}, insecure=False)
+    check_endpoints(["tcp/0.0.0.0:7447"], ["tcp/router:7447"], {}, insecure=True)  # explicit opt-out
+    with pytest.raises(TLSSetupError, match="refusing to connect to tcp/router:7447 without TLS"):
+        check_endpoints([], ["tcp/router:7447"], {}, insecure=False)
+    check_endpoints([], ["tls/router:7447"], {}, insecure=False)  # the router's TLS: --zenoh.config_file
+
+    tls = TLSConfig(ca=str(lab / "ca.pem"), certificate=str(lab / "server.pem"), private_key=str(lab / "server.key"))
+    tls.check("server", "--tls")
+    path = write_zenoh_config(tls.zenoh_settings("server"), None, "--zenoh.config_file")
+    got = file_tls(path)
+    assert got == {"listen_certificate": str(lab / "server.pem"), "listen_private_key": str(lab / "server.key"),
+                   "enable_mtls": True, "root_ca_certificate": str(lab / "ca.pem")}
+    check_endpoints(["tls/0.0.0.0:7447"], [], got, insecure=False)  # mutual TLS: any address
+
+    base = tmp_path / "acl.json5"  # a user's own file (an ACL, say): kept, TLS merged in
+    base.write_text('{ access_control: { enabled: true, default_permission: "deny" } }')
+    merged = zenoh.Config.from_file(write_zenoh_config(tls.zenoh_settings("server"), str(base), "--zenoh.config_file"))
+    assert json.loads(merged.get_json("access_control/enabled")) is True
+    assert json.loads(merged.get_json("transport/link/tls/enable_mtls")) is True
+    clash = tmp_path / "clash.json5"
+    clash.write_text('{ transport: { link: { tls: { listen_certificate: "/other.pem" } } } }')
+    with pytest.raises(TLSSetupError, match=r"--zenoh.config_file .*clash.json5 sets transport/link/tls/"
+                                            r"listen_certificate='/other.pem'.*give TLS in one place"):
+        write_zenoh_config(tls.zenoh_settings("server"), str(clash), "--zenoh.config_file")
+
+
+def test_robot_config_checks_its_tls_before_connecting(lab):
+    from lerobot_temporalflow.inference.remote_client import TemporalFlowRemoteConfig
+    from lerobot_temporalflow.inference.tls import TLSConfig, TLSSetupError
+
+    kw = dict(deployment=DEPLOYMENT, semantics=SEMANTICS)
+    with pytest.raises(TLSSetupError, match=r"--inference.endpoint=tls/gpu:7447 is TLS: pass --inference.tls.ca"):
+        TemporalFlowRemoteConfig(endpoint="tls/gpu:7447", **kw)
+    robot = TLSConfig(ca=str(lab / "ca.pem"), certificate=str(lab / "robot.pem"), private_key=str(lab / "robot.key"))
+    with pytest.raises(TLSSetupError, match=r"--inference.tls.\* is set but --inference.endpoint=tcp/gpu:7447 is "
+                                            r"plain tcp: use tls/gpu:<port>"):
+        TemporalFlowRemoteConfig(endpoint="tcp/gpu:7447", tls=robot, **kw)
+    expired = TLSConfig(ca=str(lab / "ca.pem"), certificate=str(lab / "expired.pem"),
+                        private_key=str(lab / "expired.key"))
+    with pytest.raises(TLSSetupError, match=r"--inference.tls.certificate .*expired.pem is valid from 2020-01-01"):
+        TemporalFlowRemoteConfig(endpoint="tls/gpu:7447", tls=expired, **kw)
+    cfg = TemporalFlowRemoteConfig(endpoint="tls/gpu:7447", tls=robot, **kw)
+    transport = cfg.for_transport()
+    from lerobot_temporalflow.inference.tls import file_tls
+
+    assert file_tls(transport.zenoh_config_path) == {
+        "root_ca_certificate": str(lab / "ca.pem"), "connect_certificate": str(lab / "robot.pem"),
+        "connect_private_key": str(lab / "robot.key"), "enable_mtls": True, "verify_name_on_connect": True}
+
+
+# A TLS server on loopback -----------------------------------------------------------------------------------------
+class Launched(Server):
+    """Server with a full argv (a console script or ``python -c``) and any endpoint."""
+
+    def __init__(self, argv: list[str], log: Path, endpoint: str):
+        self.log, self.endpoint = log, endpoint
+        self._file = open(log, "w")
+        self.proc = subprocess.Popen(argv, stdout=self._file, stderr=subprocess.STDOUT, env=ENV, cwd=log.parent)
+
+
+def tls_server_args(checkpoint, lab: Path, port: int, *extra) -> list[str]:
+    args = [a for a in server_args(checkpoint, port) if not a.startswith("--zenoh")]
+    return [*args, f"--zenoh.listen_endpoints=[tls/127.0.0.1:{port}]", f"--tls.ca={lab / 'ca.pem'}",
+            f"--tls.certificate={lab / 'server.pem'}", f"--tls.private_key={lab / 'server.key'}", *extra]
+
+
+def robot_tls(lab: Path, name: str = "robot", ca: str = "ca.pem"):
+    from lerobot_temporalflow.inference.tls import TLSConfig
+
+    return TLSConfig(ca=str(lab / ca), certificate=str(lab / f"{name}.pem"), private_key=str(lab / f"{name}.key"))
+
+
+def engine_for(endpoint: str, tls=None, **overrides):
+    from lerobot_temporalflow.inference.remote_client import TemporalFlowRemoteConfig, connect_engine
+    from lerobot_temporalflow.inference.tls import TLSConfig
+
+    kw = dict(deployment=DEPLOYMENT, semantics=SEMANTICS, endpoint=endpoint, action_timeout_s=60.0,
+              startup_timeout_s=120.0, max_observation_age_s=60.0, handshake_timeout_s=20.0, tls=tls or TLSConfig())
+    kw.update(overrides)
+    return connect_engine(TemporalFlowRemoteConfig(**kw), features=robot_features(), action_feature=action_feature(),
+                          action_interval=1 / FPS, task="push the square")
+
+
+@pytest.fixture(scope="module")
+def tls_server(checkpoint, lab, tmp_path_factory):
+    port = free_port()
+    srv = Launched([str(BIN / "lerobot-temporalflow-serve"),
+                    *tls_server_args(checkpoint, lab, port, "--execution.idle_timeout_s=3")],
+                   tmp_path_factory.mktemp("tls_server") / "server.log", f"tls/127.0.0.1:{port}")
+    try:
+        yield srv.wait_ready()
+    finally:
+        srv.stop()
+
+
+@pytest.fixture(scope="module")
+def reference_runner(checkpoint):
+    import draccus
+    from lerobot.remote_inference import load_deployment
+
+    from lerobot_temporalflow.inference.remote_server import TemporalFlowServerConfig, as_server_config, \
+        declare_history_features
+
+    cfg = draccus.parse(TemporalFlowServerConfig, args=server_args(checkpoint, free_port()))
+    return load_deployment(declare_history_features(as_server_config(cfg)))[0]
+
+
+def run_episode(engine, frames, *, on_tick=None, until_failed=False, max_s=None):
+    """The control loop at FPS; returns (tick, features sent, chunk) per exchange and the ticks at which an action
+    was dispatched. until_failed: keep ticking (the last frame repeated) until the engine latches a fault, popping
+    an action at every allowed tick as lerobot-rollout does (so the buffer can run dry); otherwise only while more
+    than one is buffered (test_remote.stream: the robot never starves on a loaded machine)."""
+    records, dispatched = [], []
+    infer = engine.client.infer
+
+    def recording_infer(request, **kwargs):
+        chunk = infer(request, **kwargs)
+        records.append((engine.tick_of(request.observation.observation_id), dict(request.observation.features),
+                        chunk.canonical_actions.clone()))
+        return chunk
+
+    engine.client.infer = recording_infer
+    engine.start()
+    engine.resume()
+    t, started = 0, time.monotonic()
+    while True:
+        if t >= len(frames) and not until_failed:
+            break
+        if until_failed and (engine.failed or (max_s and time.monotonic() - started > max_s)):
+            break
+        tick_start = time.monotonic()
+        engine.submit_observation({k: v.copy() for k, v in frames[min(t, len(frames) - 1)].items()})
+        if engine.dispatch_allowed() and (until_failed or engine.runtime.queue.qsize() > 1) and \
+                engine.get_action(None) is not None:
+            dispatched.append(t)
+        if on_tick is not None:
+            on_tick(t)
+        t += 1
+        time.sleep(max(0.0, 1 / FPS - (time.monotonic() - tick_start)))
+    return records, dispatched
+
+
+def assert_chunks_are_the_local_ones(records, frames, reference_runner):
+    assert records and None not in [tick for tick, _, _ in records], records
+    for tick, sent, chunk in records:
+        for key, value in history_of(frames, tick, OFFSETS).items():
+            np.testing.assert_array_equal(sent[key], value, err_msg=f"tick {tick} {key}")
+        assert torch.equal(chunk, reference_chunk(reference_runner, frames, tick, OFFSETS)), f"tick {tick}"
+
+
+def hostile_connect(endpoint: str, zenoh_settings: dict | None) -> str:
+    """LeRobot's own RemoteClient (not ours: its checks would refuse first) with hand-made Zenoh TLS settings;
+    returns what the connection attempt raised."""
+    from lerobot.inference import RemoteInferenceConfig
+    from lerobot.remote_inference import RemoteClient
+
+    from lerobot_temporalflow.inference.tls import write_zenoh_config
+
+    path = write_zenoh_config(zenoh_settings, None, "test") if zenoh_settings is not None else None
+    cfg = RemoteInferenceConfig(deployment=DEPLOYMENT, semantics=SEMANTICS, endpoint=endpoint,
+                                zenoh_config_path=path, handshake_timeout_s=3.0)
+    try:
+        client = RemoteClient.connect(cfg)
+    except (ConnectionError, TimeoutError) as e:
+        return f"{type(e).__name__}: {e}"
+    client.close()
+    raise AssertionError(f"{endpoint} with {zenoh_settings} was let in")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_mutual_tls_rollout_gets_the_local_chunks_and_hostile_clients_are_refused(tls_server, lab, reference_runner):
+    """A robot with its certificate runs an episode over tls/127.0.0.1; meanwhile a client with no certificate, a
+    self-signed one, an expired one and plain TCP to the TLS port are each refused, and the robot's run is not
+    disturbed: every chunk is bitwise the local one for its tick (what plain TCP gives, test_remote.py)."""
+    from lerobot_temporalflow.inference.tls import TLSConfig
+
+    port = tls_server.endpoint.rsplit(":", 1)[1]
+    ca = str(lab / "ca.pem")
+    hostile = {
+        "no certificate": (tls_server.endpoint, {"root_ca_certificate": ca, "enable_mtls": False}),
+        "self-signed": (tls_server.endpoint, {"root_ca_certificate": ca, "enable_mtls": True,
+                                              "connect_certificate": str(lab / "self_signed.pem"),
+                                              "connect_private_key": str(lab / "self_signed.key")}),
+        "expired": (tls_server.endpoint, {"root_ca_certificate": ca, "enable_mtls": True,
+                                          "connect_certificate": str(lab / "expired.pem"),
+                                          "connect_private_key": str(lab / "expired.key")}),
+        "plain tcp": (f"tcp/127.0.0.1:{port}", None),
+    }
+    frames = [scene_frame(s) for s in scene_steps(60)]
+    engine = engine_for(tls_server.endpoint, robot_tls(lab))
+    refused, current = {}, {"tick": -1}
+
+    def attack():
+        while current["tick"] < 10:
+            time.sleep(0.05)
+        for name, (endpoint, settings) in hostile.items():
+            refused[name] = hostile_connect(endpoint, settings)
+
+    attacker = threading.Thread(target=attack, daemon=True)
+    attacker.start()
+    try:
+        records, dispatched = run_episode(engine, frames, on_tick=lambda t: current.update(tick=t))
+    finally:
+        engine.stop()
+        attacker.join(60)
+    assert not engine.failed, engine.failure_traceback
+    assert set(refused) == set(hostile), refused
+    for name, error in refused.items():
+        assert error.startswith("ConnectionError: Cannot open remote connection"), (name, error)
+    assert dispatched and any(t >= 15 for t, _, _ in records), records
+    assert_chunks_are_the_local_ones(records, frames, reference_runner)
+    # our own client says what to check when the handshake is refused (here: a certificate of another CA)
+    with pytest.raises(ConnectionError, match=r"Over TLS, a refused handshake looks the same: the host in "
+                                              r"tls/127.0.0.1:\d+ must be one of the server certificate's names"):
+        engine_for(tls_server.endpoint, TLSConfig(ca=str(lab / "rogue_ca.pem"),
+                                                  certificate=str(lab / "self_signed.pem"),
+                                                  private_key=str(lab / "self_signed.key")),
+                   handshake_timeout_s=3.0)
+    assert tls_server.alive()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(400)
+def test_lerobot_rollout_over_mutual_tls_as_the_readme_says(tls_server, lab, tmp_path):
+    """The README's Deploy recipe, robot side, through lerobot-rollout: --inference.tls.* and a tls/ endpoint."""
+    rc, log = rollout([*remote_rollout_args(tls_server.endpoint, "temporalflow_remote"), "--duration=5",
+                       f"--inference.tls.ca={lab / 'ca.pem'}", f"--inference.tls.certificate={lab / 'robot.pem'}",
+                       f"--inference.tls.private_key={lab / 'robot.key'}"], tmp_path)
+    assert rc == 0, log[-5000:]
+    assert "Remote rollout admitted" in log and "tick 15 is the first with full history" in log, log[-5000:]
+
+
+# Faults -----------------------------------------------------------------------------------------------------------
+FAULT_TIMEOUTS = dict(action_timeout_s=8.0, action_starvation_grace_s=3.0, startup_timeout_s=120.0)
+FAULT_BOUND_S = 8.0 + 16 / FPS + 3.0 + 5  # action timeout, or the buffered chunk played out + the grace; + slack
+
+
+def assert_motion_revoked(engine):
+    """After the fault: no dispatch, no action, whatever the robot keeps submitting."""
+    for t in range(5):
+        engine.submit_observation({k: v.copy() for k, v in scene_frame(100 + t).items()})
+        assert not engine.dispatch_allowed() and engine.get_action(None) is None
+        time.sleep(1 / FPS)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_server_killed_mid_episode_then_restarted(checkpoint, lab, reference_runner, tmp_path):
+    """kill -9 the server at tick 25: the robot never acts on a chunk afterwards, the engine latches one fault within
+    the action timeout plus the starvation grace; the restarted server serves a new session whose first request
+    carries only the new episode (all history padded, the new first frame), with the local chunks."""
+    port = free_port()
+    argv = [str(BIN / "lerobot-temporalflow-serve"), *tls_server_args(checkpoint, lab, port,
+                                                                       "--execution.idle_timeout_s=3")]
+    srv = Launched(argv, tmp_path / "server1.log", f"tls/127.0.0.1:{port}").wait_ready()
+    frames = [scene_frame(s) for s in scene_steps(40)]
+    engine = engine_for(srv.endpoint, robot_tls(lab), **FAULT_TIMEOUTS)
+    killed = {}
+
+    def kill_at(t):
+        if t == 25 and not killed:
+            os.kill(srv.proc.pid, signal.SIGKILL)
+            killed["at"], killed["time"] = t, time.monotonic()
+
+    try:
+        records, dispatched = run_episode(engine, frames, on_tick=kill_at, until_failed=True, max_s=90)
+        failed_after = time.monotonic() - killed["time"]
+        assert engine.failed, "the engine kept going without a server"
+        assert failed_after < FAULT_BOUND_S, (failed_after, engine.failure_traceback)
+        assert any(word in engine.failure_traceback for word in ("deadline", "exhausted", "timed out", "Timeout")), \
+            engine.failure_traceback
+        assert_motion_revoked(engine)
+    finally:
+        engine.stop()
+        srv.stop()
+    assert [t for t, _, _ in records if t > killed["at"]] == []  # nothing was answered after the kill
+    assert_chunks_are_the_local_ones(records, frames, reference_runner)
+
+    restarted = time.monotonic()
+    srv2 = Launched(argv, tmp_path / "server2.log", f"tls/127.0.0.1:{port}").wait_ready()
+    episode2 = [scene_frame(s) for s in scene_steps(60)[30:50]]  # another episode: other frames from tick 0
+    engine2 = engine_for(srv2.endpoint, robot_tls(lab))
+    try:
+        records2, _ = run_episode(engine2, episode2)
+    finally:
+        engine2.stop()
+        srv2.stop()
+    first_chunk_s = time.monotonic() - restarted
+    assert not engine2.failed, engine2.failure_traceback
+    tick0, sent0, _ = records2[0]
+    assert tick0 == 0 and sent0[f"{HEAD}.history_is_pad"].tolist() == [True, True]
+    for rho in OFFSETS:  # the new episode's first frame, never a frame of the killed one
+        np.testing.assert_array_equal(sent0[f"{HEAD}.history.{rho}"], episode2[0][HEAD])
+    assert_chunks_are_the_local_ones(records2, episode2, reference_runner)
+    print(f"time to first chunk after restart (server start + admission + first chunk): {first_chunk_s:.1f} s")
+
+
+SLOW_SERVER = """
+import sys, time
+from lerobot.inference.policy_runner import PolicyRunner
+delay, _predict = float(sys.argv[1]), PolicyRunner.predict
+def slow_predict(self, *args, **kwargs):  # the injected delay: every chunk takes `delay` seconds longer
+    time.sleep(delay)
+    return _predict(self, *args, **kwargs)
+PolicyRunner.predict = slow_predict
+sys.argv = ["lerobot-temporalflow-serve", *sys.argv[2:]]
+from lerobot_temporalflow.inference.remote_server import main
+main()
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_slow_server_and_a_reply_that_never_comes(checkpoint, lab, reference_runner, tmp_path):
+    """A server 1.2 s slower per chunk (inside the 16-action horizon at 5 Hz): the robot keeps going, every chunk is
+    the local one for the tick it was asked at (late chunks are merged aligned, never replayed from the start).
+    Then the server stops answering (SIGSTOP with a chunk in flight): one fault within the action timeout, and no
+    action after it."""
+    port = free_port()
+    srv = Launched([sys.executable, "-c", SLOW_SERVER, "1.2",
+                    *tls_server_args(checkpoint, lab, port, "--execution.idle_timeout_s=3")],
+                   tmp_path / "slow.log", f"tls/127.0.0.1:{port}").wait_ready()
+    frames = [scene_frame(s) for s in scene_steps(50)]
+    try:
+        engine = engine_for(srv.endpoint, robot_tls(lab), refill_seconds=2.0, action_starvation_grace_s=10.0)
+        try:
+            records, dispatched = run_episode(engine, frames)
+        finally:
+            engine.stop()
+        assert not engine.failed, engine.failure_traceback
+        assert len(records) >= 3 and dispatched, (records, dispatched)
+        assert_chunks_are_the_local_ones(records, frames, reference_runner)
+
+        engine = engine_for(srv.endpoint, robot_tls(lab), **FAULT_TIMEOUTS)
+        stopped = {}
+
+        def freeze_once_in_flight(t):
+            if not stopped and t >= 20 and engine.runtime.pending is not None:
+                os.kill(srv.proc.pid, signal.SIGSTOP)
+                stopped["at"], stopped["time"] = t, time.monotonic()
+
+        try:
+            records, _ = run_episode(engine, frames, on_tick=freeze_once_in_flight, until_failed=True, max_s=90)
+            assert engine.failed and stopped, (stopped, engine.failure_traceback)
+            assert time.monotonic() - stopped["time"] < FAULT_BOUND_S, engine.failure_traceback
+            assert_motion_revoked(engine)
+        finally:
+            engine.stop()
+        assert [t for t, _, _ in records if t >= stopped["at"]] == []  # the frozen request never answered
+    finally:
+        os.kill(srv.proc.pid, signal.SIGCONT)
+        srv.stop()
