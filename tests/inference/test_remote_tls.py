@@ -433,58 +433,6 @@ def assert_motion_revoked(engine):
         time.sleep(1 / FPS)
 
 
-@pytest.mark.slow
-@pytest.mark.timeout(600)
-def test_server_killed_mid_episode_then_restarted(checkpoint, lab, reference_runner, tmp_path):
-    """kill -9 the server at tick 25: the robot never acts on a chunk afterwards, the engine latches one fault within
-    the action timeout plus the starvation grace; the restarted server serves a new session whose first request
-    carries only the new episode (all history padded, the new first frame), with the local chunks."""
-    port = free_port()
-    argv = [str(BIN / "lerobot-temporalflow-serve"), *tls_server_args(checkpoint, lab, port,
-                                                                       "--execution.idle_timeout_s=3")]
-    srv = Launched(argv, tmp_path / "server1.log", f"tls/127.0.0.1:{port}").wait_ready()
-    frames = [scene_frame(s) for s in scene_steps(40)]
-    engine = engine_for(srv.endpoint, robot_tls(lab), **FAULT_TIMEOUTS)
-    killed = {}
-
-    def kill_at(t):
-        if t == 25 and not killed:
-            os.kill(srv.proc.pid, signal.SIGKILL)
-            killed["at"], killed["time"] = t, time.monotonic()
-
-    try:
-        records, dispatched = run_episode(engine, frames, on_tick=kill_at, until_failed=True, max_s=90)
-        failed_after = time.monotonic() - killed["time"]
-        assert engine.failed, "the engine kept going without a server"
-        assert failed_after < FAULT_BOUND_S, (failed_after, engine.failure_traceback)
-        assert any(word in engine.failure_traceback for word in ("deadline", "exhausted", "timed out", "Timeout")), \
-            engine.failure_traceback
-        assert_motion_revoked(engine)
-    finally:
-        engine.stop()
-        srv.stop()
-    assert [t for t, _, _ in records if t > killed["at"]] == []  # nothing was answered after the kill
-    assert_chunks_are_the_local_ones(records, frames, reference_runner)
-
-    restarted = time.monotonic()
-    srv2 = Launched(argv, tmp_path / "server2.log", f"tls/127.0.0.1:{port}").wait_ready()
-    episode2 = [scene_frame(s) for s in scene_steps(60)[30:50]]  # another episode: other frames from tick 0
-    engine2 = engine_for(srv2.endpoint, robot_tls(lab))
-    try:
-        records2, _ = run_episode(engine2, episode2)
-    finally:
-        engine2.stop()
-        srv2.stop()
-    first_chunk_s = time.monotonic() - restarted
-    assert not engine2.failed, engine2.failure_traceback
-    tick0, sent0, _ = records2[0]
-    assert tick0 == 0 and sent0[f"{HEAD}.history_is_pad"].tolist() == [True, True]
-    for rho in OFFSETS:  # the new episode's first frame, never a frame of the killed one
-        np.testing.assert_array_equal(sent0[f"{HEAD}.history.{rho}"], episode2[0][HEAD])
-    assert_chunks_are_the_local_ones(records2, episode2, reference_runner)
-    print(f"time to first chunk after restart (server start + admission + first chunk): {first_chunk_s:.1f} s")
-
-
 SLOW_SERVER = """
 import sys, time
 from lerobot.inference.policy_runner import PolicyRunner
@@ -497,29 +445,61 @@ sys.argv = ["lerobot-temporalflow-serve", *sys.argv[2:]]
 from lerobot_temporalflow.inference.remote_server import main
 main()
 """
+SLOW_S = 1.2  # inside the horizon: 16 actions at 5 Hz = 3.2 s
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(600)
-def test_slow_server_and_a_reply_that_never_comes(checkpoint, lab, reference_runner, tmp_path):
-    """A server 1.2 s slower per chunk (inside the 16-action horizon at 5 Hz): the robot keeps going, every chunk is
-    the local one for the tick it was asked at (late chunks are merged aligned, never replayed from the start).
-    Then the server stops answering (SIGSTOP with a chunk in flight): one fault within the action timeout, and no
-    action after it."""
+@pytest.mark.timeout(900)
+def test_server_killed_restarted_slow_then_silent(checkpoint, lab, reference_runner, tmp_path):
+    """1. kill -9 the server at tick 25: the robot never acts on a chunk afterwards, and the engine latches one
+    fault within the action timeout (or the buffered chunk played out plus the starvation grace).
+    2. The server restarted, SLOW_S slower per chunk (the injected delay): a new session whose first request carries
+    only the new episode (all history padded, the new first frame); the robot keeps going and every chunk is the
+    local one for the tick it was asked at (late chunks are merged aligned, never replayed from their start).
+    3. Then it stops answering (SIGSTOP with a chunk in flight): one fault within the same bound, no action after."""
     port = free_port()
-    srv = Launched([sys.executable, "-c", SLOW_SERVER, "1.2",
-                    *tls_server_args(checkpoint, lab, port, "--execution.idle_timeout_s=3")],
-                   tmp_path / "slow.log", f"tls/127.0.0.1:{port}").wait_ready()
-    frames = [scene_frame(s) for s in scene_steps(50)]
+    args = tls_server_args(checkpoint, lab, port, "--execution.idle_timeout_s=3")
+    srv = Launched([str(BIN / "lerobot-temporalflow-serve"), *args], tmp_path / "server1.log",
+                   f"tls/127.0.0.1:{port}").wait_ready()
+    frames = [scene_frame(s) for s in scene_steps(40)]
+    engine = engine_for(srv.endpoint, robot_tls(lab), **FAULT_TIMEOUTS)
+    killed = {}
+
+    def kill_at(t):
+        if t == 25 and not killed:
+            os.kill(srv.proc.pid, signal.SIGKILL)
+            killed["at"], killed["time"] = t, time.monotonic()
+
     try:
+        records, _ = run_episode(engine, frames, on_tick=kill_at, until_failed=True, max_s=90)
+        failed_after = time.monotonic() - killed["time"]
+        assert engine.failed, "the engine kept going without a server"
+        assert failed_after < FAULT_BOUND_S, (failed_after, engine.failure_traceback)
+        assert any(word in engine.failure_traceback for word in ("deadline", "exhausted", "timed out", "Timeout")), \
+            engine.failure_traceback
+        assert_motion_revoked(engine)
+    finally:
+        engine.stop()
+        srv.stop()
+    assert [t for t, _, _ in records if t > killed["at"]] == []  # nothing was answered after the kill
+    assert_chunks_are_the_local_ones(records, frames, reference_runner)
+
+    srv = Launched([sys.executable, "-c", SLOW_SERVER, str(SLOW_S), *args], tmp_path / "server2.log",
+                   f"tls/127.0.0.1:{port}").wait_ready()
+    try:
+        episode2 = [scene_frame(s) for s in scene_steps(60)[20:60]]  # another episode: other frames from tick 0
         engine = engine_for(srv.endpoint, robot_tls(lab), refill_seconds=2.0, action_starvation_grace_s=10.0)
         try:
-            records, dispatched = run_episode(engine, frames)
+            records, dispatched = run_episode(engine, episode2)
         finally:
             engine.stop()
         assert not engine.failed, engine.failure_traceback
         assert len(records) >= 3 and dispatched, (records, dispatched)
-        assert_chunks_are_the_local_ones(records, frames, reference_runner)
+        tick0, sent0, _ = records[0]
+        assert tick0 == 0 and sent0[f"{HEAD}.history_is_pad"].tolist() == [True, True]
+        for rho in OFFSETS:  # the new episode's first frame, never a frame of the killed one
+            np.testing.assert_array_equal(sent0[f"{HEAD}.history.{rho}"], episode2[0][HEAD])
+        assert_chunks_are_the_local_ones(records, episode2, reference_runner)
 
         engine = engine_for(srv.endpoint, robot_tls(lab), **FAULT_TIMEOUTS)
         stopped = {}
