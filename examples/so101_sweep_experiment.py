@@ -260,9 +260,9 @@ def table(root: Path, results: Path | None = None) -> str:
         f"{amb['flow_matching_bound']:.4f} (the Bayes-optimal single-frame velocity), squared chunk error "
         f"{amb['mse_bound']:.4f} for the best point prediction, {2 * amb['mse_bound']:.4f} for a perfect single-frame "
         "sampler; on the other frames all three are 0.", "",
-        "| row | seeds | FM loss, ambiguous | FM loss, other | sampled chunk error, ambiguous | removed | swapped | "
-        "other episode | EPE t-8 / zero px | success (Wilson 95 %) | train min |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| row | seeds | FM loss, ambiguous | per seed (below the bound) | FM loss, other | sampled chunk error, "
+        "ambiguous | removed | swapped | other episode | EPE t-8 / zero px | success (Wilson 95 %) | train min |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in ROWS:
         rs = [d for d in done if d["row"] == row]
@@ -274,8 +274,10 @@ def table(root: Path, results: Path | None = None) -> str:
         lo, hi = wilson_interval(k, n)
         epe_s = (f"{np.mean([e[next(iter(e))]['model'] for e in epe]):.1f} / "
                  f"{np.mean([e[next(iter(e))]['zero'] for e in epe]):.1f}") if epe else "–"
+        amb_fm = [r["heldout"]["ambiguous"]["flow_matching_loss"] for r in sorted(rs, key=lambda r: r["seed"])]
+        below = sum(v < amb["flow_matching_bound"] for v in amb_fm)
         lines.append(
-            f"| {row} | {len(rs)} | {interval([r['heldout']['ambiguous']['flow_matching_loss'] for r in rs])} | "
+            f"| {row} | {len(rs)} | {interval(amb_fm)} | {' / '.join(f'{v:.4f}' for v in amb_fm)} ({below}/{len(rs)}) | "
             f"{interval([r['heldout']['other']['flow_matching_loss'] for r in rs])} | "
             f"{interval([r['heldout']['ambiguous']['sampled_error'] for r in rs])} | {diag('removed')} | "
             f"{diag('swapped')} | {diag('other_episode')} | {epe_s} | {k}/{n} [{lo:.2f}, {hi:.2f}] | "
