@@ -277,7 +277,8 @@ def table(root: Path, results: Path | None = None) -> str:
         amb_fm = [r["heldout"]["ambiguous"]["flow_matching_loss"] for r in sorted(rs, key=lambda r: r["seed"])]
         below = sum(v < amb["flow_matching_bound"] for v in amb_fm)
         lines.append(
-            f"| {row} | {len(rs)} | {interval(amb_fm)} | {' / '.join(f'{v:.4f}' for v in amb_fm)} ({below}/{len(rs)}) | "
+            f"| {row} | {len(rs)} | {interval(amb_fm)} | "
+            f"{' / '.join(f'{v:.4f}' for v in amb_fm)} ({below}/{len(rs)}) | "
             f"{interval([r['heldout']['other']['flow_matching_loss'] for r in rs])} | "
             f"{interval([r['heldout']['ambiguous']['sampled_error'] for r in rs])} | {diag('removed')} | "
             f"{diag('swapped')} | {diag('other_episode')} | {epe_s} | {k}/{n} [{lo:.2f}, {hi:.2f}] | "
