@@ -421,7 +421,9 @@ def test_lerobot_rollout_over_mutual_tls_as_the_readme_says(tls_server, lab, tmp
 
 
 # Faults -----------------------------------------------------------------------------------------------------------
-FAULT_TIMEOUTS = dict(action_timeout_s=8.0, action_starvation_grace_s=3.0, startup_timeout_s=120.0)
+# refill 2 s of the 3.2 s horizon: slack for a loaded CI box before the fault (as test_remote.remote_rollout_args)
+FAULT_TIMEOUTS = dict(action_timeout_s=8.0, action_starvation_grace_s=3.0, startup_timeout_s=120.0,
+                      refill_seconds=2.0)
 FAULT_BOUND_S = 8.0 + 16 / FPS + 3.0 + 5  # action timeout, or the buffered chunk played out + the grace; + slack
 
 
@@ -472,6 +474,7 @@ def test_server_killed_restarted_slow_then_silent(checkpoint, lab, reference_run
 
     try:
         records, _ = run_episode(engine, frames, on_tick=kill_at, until_failed=True, max_s=90)
+        assert killed, f"the engine failed before the kill: {engine.failure_traceback}"
         failed_after = time.monotonic() - killed["time"]
         assert engine.failed, "the engine kept going without a server"
         assert failed_after < FAULT_BOUND_S, (failed_after, engine.failure_traceback)
