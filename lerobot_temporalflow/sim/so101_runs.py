@@ -1,8 +1,12 @@
 """Train / evaluate on SO-101 through LeRobot's own CLIs (`lerobot-train`, `lerobot-eval`), offline action loss on
-held-out episodes, and the quickstart (record -> label -> train -> eval -> flow picture -> report)."""
+held-out episodes, and the quickstart (record -> label -> train -> eval -> flow picture -> report).
+
+    python -m lerobot_temporalflow.sim.so101_runs quickstart --out DIR   # record, label, train, eval, picture, report
+"""
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import subprocess
@@ -183,3 +187,21 @@ def quickstart(out="outputs/quickstart_so101", *, episodes: int = 12, steps: int
     print("\n".join(lines))
     result.update(times=times, recording=rec, train=tr, eval=ev, picture=str(picture), report=str(out / "report.md"))
     return result
+
+
+# ----------------------------------------------------------------------------------------------- CLI
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m lerobot_temporalflow.sim.so101_runs",
+                                description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    q = sub.add_parser("quickstart", help="record, label, train, eval, draw (see quickstart())")
+    q.add_argument("--out", type=Path, default=Path("outputs/quickstart_so101"))
+    q.add_argument("--episodes", type=int, default=12)
+    q.add_argument("--steps", type=int, default=100)
+    q.add_argument("--eval-episodes", type=int, default=1)
+    a = p.parse_args(argv)
+    quickstart(a.out, episodes=a.episodes, steps=a.steps, eval_episodes=a.eval_episodes)
+
+
+if __name__ == "__main__":
+    main()
