@@ -40,9 +40,10 @@ SO-101 front, 128x128 (true calibration score 0.7475), the target missed (3-10 m
 (Before the pivot parameterisation, the same 128 px rows ended 7-21 mm / 0.5-1.6 deg off, and two 256 px rows stuck
 21-24 mm off at a lower score than the true camera's: Nelder-Mead crawling along the rotate-vs-shift valley.)
 
-LIBERO agentview, 256x256 (recorded with `python -m lerobot_temporalflow.sim.libero record --root outputs/libero_check
---tasks libero_spatial:0 --num-episodes 2`, then `python benchmarks/calibration_check_sim.py --root outputs/libero_check
---embodiment configs/embodiments/libero_panda_agentview.yaml --frames 3 --dirs 1`; true calibration score 0.6891):
+LIBERO agentview, 256x256 (recorded with `python -m lerobot_temporalflow.sim.libero_demos record
+--root outputs/libero_check --tasks libero_spatial:0 --num-episodes 2`, then `python benchmarks/calibration_check_sim.py
+--root outputs/libero_check --embodiment configs/embodiments/libero_panda_agentview.yaml --frames 3 --dirs 1`; true
+calibration score 0.6891):
 
 | perturbation (mm, deg) | reproj. px | score | refined score | recovered error (mm, deg) | of it depth / lateral mm | reproj. px after |
 |---|---|---|---|---|---|---|

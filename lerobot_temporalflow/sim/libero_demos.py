@@ -1,9 +1,9 @@
 """Scripted LIBERO demonstrations: a privileged-state waypoint policy driving LIBERO's own OSC controller, recorded
 as a LeRobotDataset v3 in LeRobot's LIBERO conventions.
 
-    python -m lerobot_temporalflow.sim.libero record --root DIR --tasks libero_spatial:0,libero_10:0 \\
+    python -m lerobot_temporalflow.sim.libero_demos record --root DIR --tasks libero_spatial:0,libero_10:0 \\
         --num-episodes 5 --seed 0
-    python -m lerobot_temporalflow.sim.libero record --dry-run --tasks libero_10:0 --num-episodes 20   # physics only
+    python -m lerobot_temporalflow.sim.libero_demos record --dry-run --tasks libero_10:0 --num-episodes 20  # physics
 
 The policy reads object poses from the sim (body positions LIBERO's predicates use), plans pick-and-place stages
 (above -> down -> close -> lift -> carry -> lower -> open -> retreat) and emits LIBERO's 7-d relative OSC_POSE action
@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -387,7 +388,11 @@ def embodiment_for(tasks) -> Path:
 
 # ------------------------------------------------------------------------------------------------- CLI
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m lerobot_temporalflow.sim.libero record", description=__doc__.split("\n")[0])
+    top = argparse.ArgumentParser(prog="python -m lerobot_temporalflow.sim.libero_demos",
+                                  description=__doc__.split("\n")[0])
+    sub = top.add_subparsers(dest="cmd", required=True)
+    ap = sub.add_parser("record", description=__doc__.split("\n")[0],
+                        help="scripted demonstrations -> LeRobotDataset v3 (or --dry-run: success only)")
     ap.add_argument("--root", help="output dataset directory (required unless --dry-run)")
     ap.add_argument("--tasks", default=",".join(TASK_PLANS), help=f"comma-separated, from {sorted(TASK_PLANS)}")
     ap.add_argument("--num-episodes", type=int, default=5, help="successful episodes per task")
@@ -401,7 +406,7 @@ def main(argv=None) -> int:
                     help="lerobot: exactly LeRobot's public LIBERO features (no joints, no camera pose)")
     ap.add_argument("--dry-run", action="store_true", help="physics-only success measurement, writes nothing")
     ap.add_argument("--no-progress", action="store_true")
-    args = ap.parse_args(argv)
+    args = top.parse_args(argv)
     tasks = tuple(t.strip() for t in args.tasks.split(",") if t.strip())
     if args.dry_run:
         res = {}
@@ -422,3 +427,7 @@ def main(argv=None) -> int:
                  max_attempts=args.max_attempts, layout=args.layout)
     print(json.dumps(asdict(rep), indent=1))
     return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
