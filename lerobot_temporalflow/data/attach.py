@@ -38,8 +38,9 @@ class FlowLabelDataset(torch.utils.data.Dataset):
             ehash = None
             if embodiment is not None:
                 from lerobot_temporalflow.data.embodiment import Embodiment
+                from lerobot_temporalflow.data.scenes import load_embodiment
 
-                emb = embodiment if isinstance(embodiment, Embodiment) else Embodiment.load(embodiment)
+                emb = embodiment if isinstance(embodiment, Embodiment) else load_embodiment(embodiment)
                 ehash = emb.hash()
             self.store.check_fresh(root, ehash)
         n = getattr(dataset.meta, "total_frames", None)

@@ -427,11 +427,11 @@ def simulator_iou(plane_masks: list[np.ndarray], silhouettes) -> float:
 
 def check(dataset, embodiment_yaml, *, episodes=None, frames: int = 4, gap: int = 8, out=None, video: bool = False,
           do_refine: bool = False, fit_intrinsics: bool = False) -> CheckResult:
-    from lerobot_temporalflow.data.embodiment import Embodiment
     from lerobot_temporalflow.data.labelling import resolve_root
+    from lerobot_temporalflow.data.scenes import load_embodiment
 
     root = resolve_root(dataset)
-    emb = Embodiment.load(embodiment_yaml)
+    emb = load_embodiment(embodiment_yaml)
     samples = load_samples(root, emb, episodes, frames, gap)
     scorer = Scorer(emb, samples)
     cam = camera_with(emb, emb.T_cam_from_base)

@@ -23,7 +23,6 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_temporalflow.constants import FLOW_INTERVALS
-from lerobot_temporalflow.data.embodiment import Embodiment
 from lerobot_temporalflow.data.label_store import MANIFEST, STORE_DIR, labeller_lock, read_columns
 from lerobot_temporalflow.data.labelling import (
     LabelSummary,
@@ -34,6 +33,7 @@ from lerobot_temporalflow.data.labelling import (
     merge_parts,
     resolve_root,
 )
+from lerobot_temporalflow.data.scenes import load_embodiment
 
 try:
     from datatrove.pipeline.base import PipelineStep
@@ -83,7 +83,7 @@ class LabelEpisodeShard(PipelineStep):
         self.report_dir = None if report_dir is None else str(report_dir)  # skipped episodes, one JSON per task
 
     def run(self, data=None, rank: int = 0, world_size: int = 1):
-        params = replace(Embodiment.load(self.embodiment_yaml).params, **self.params_overrides)
+        params = replace(load_embodiment(self.embodiment_yaml).params, **self.params_overrides)
         with self.track_time():
             s = label_dataset(self.root, self.embodiment_yaml, intervals=self.intervals, params=params,
                               num_workers=self.num_workers, num_shards=world_size, shard_index=rank, merge=False,
@@ -325,7 +325,7 @@ def label_with_datatrove(dataset_root_or_repo, embodiment_yaml, *, executor: str
     if executor == "slurm" and slurm is None:
         raise ValueError("executor='slurm' needs the Slurm options (--partition at least)")
     root = resolve_root(dataset_root_or_repo)
-    emb = Embodiment.load(embodiment_yaml)
+    emb = load_embodiment(embodiment_yaml)
     over = dict(params_overrides or {})
     params = replace(emb.params, **over)
     intervals = tuple(sorted(int(r) for r in (intervals or FLOW_INTERVALS)))

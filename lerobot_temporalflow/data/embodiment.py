@@ -37,6 +37,24 @@ class EmbodimentError(ValueError):
     pass
 
 
+def read_embodiment_file(path) -> tuple[Path, object]:
+    """(the file, its parsed YAML) of `path`: a file, or a shipped embodiment's file name
+    (shipped_configs.resolve_config)."""
+    try:
+        path = resolve_config(path, "embodiments")
+    except ShippedConfigError as e:
+        raise EmbodimentError(str(e)) from None
+    try:
+        return path, yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise EmbodimentError(f"{path}: not valid YAML: {e}") from e
+
+
+def is_scene_set(raw) -> bool:
+    """A parsed file that is a scene set (data/scenes.py): one embodiment file per scene, picked per episode."""
+    return isinstance(raw, dict) and "scenes" in raw
+
+
 @dataclass(frozen=True)
 class JointSource:
     """q[joint] = scale * dataset[key][..., index] + offset (or a constant `value`)."""
@@ -73,19 +91,12 @@ class Embodiment:
     # --------------------------------------------------------------------------------------------------- loading
     @classmethod
     def load(cls, path) -> "Embodiment":
-        """`path`: a file, or a shipped embodiment's file name (shipped_configs.resolve_config)."""
-        try:
-            path = resolve_config(path, "embodiments")
-        except ShippedConfigError as e:
-            raise EmbodimentError(str(e)) from None
-        try:
-            raw = yaml.safe_load(path.read_text())
-        except yaml.YAMLError as e:
-            raise EmbodimentError(f"{path}: not valid YAML: {e}") from e
-        if isinstance(raw, dict) and "scenes" in raw:  # one file per scene, picked per episode (data/scenes.py)
-            from lerobot_temporalflow.data.scenes import SceneSet
-
-            return SceneSet.from_dict(raw, path)
+        """One embodiment file of this class. `path`: a file, or a shipped embodiment's file name
+        (shipped_configs.resolve_config). Either kind of file, an embodiment or a scene set: scenes.load_embodiment."""
+        path, raw = read_embodiment_file(path)
+        if cls is Embodiment and is_scene_set(raw):
+            raise EmbodimentError(f"{path} is a scene set (`scenes:`): load it with "
+                                  f"lerobot_temporalflow.data.scenes.load_embodiment, which reads either kind of file")
         return cls.from_dict(raw, path)
 
     @classmethod

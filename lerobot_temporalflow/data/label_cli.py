@@ -100,7 +100,6 @@ def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     from dataclasses import replace
 
-    from lerobot_temporalflow.data.embodiment import Embodiment
     from lerobot_temporalflow.data.labelling import (
         LabellerBusyError,
         LabelWriteError,
@@ -109,6 +108,7 @@ def main(argv=None) -> int:
         merge_parts,
         resolve_root,
     )
+    from lerobot_temporalflow.data.scenes import load_embodiment
 
     over = {k: v for k, v in (("max_residual_m", args.max_residual_m), ("min_coverage", args.min_coverage))
             if v is not None}
@@ -121,7 +121,7 @@ def main(argv=None) -> int:
                                 params_overrides=over, wait=args.wait)
             print(f"merged into {store}")
             return 0
-        params = Embodiment.load(args.embodiment).params
+        params = load_embodiment(args.embodiment).params
         summary = label_dataset(
             args.dataset, args.embodiment, intervals=args.intervals, params=replace(params, **over),
             num_workers=args.num_workers, num_shards=args.num_shards, shard_index=args.shard_index,

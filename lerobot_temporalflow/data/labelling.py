@@ -37,7 +37,7 @@ from lerobot_temporalflow.data.label_store import (
     remove_temp_files,
 )
 from lerobot_temporalflow.data.pose_joints import PoseSolveError, residual_percentiles
-from lerobot_temporalflow.data.scenes import SceneSet
+from lerobot_temporalflow.data.scenes import SceneSet, load_embodiment
 from lerobot_temporalflow.flow.labels import LabelParams, label_sequence
 from lerobot_temporalflow.flow.render import Renderer
 
@@ -334,7 +334,7 @@ def label_dataset(
     is listed in the summary.
     """
     root = resolve_root(dataset_root_or_repo)
-    emb = Embodiment.load(embodiment_yaml)
+    emb = load_embodiment(embodiment_yaml)
     params = params or emb.params
     intervals = tuple(sorted(int(r) for r in (intervals or FLOW_INTERVALS)))
     if not 0 <= shard_index < num_shards:
@@ -552,7 +552,7 @@ def merge_parts(root, *, embodiment_yaml, intervals=None, params_overrides: dict
     the parts (MergeParamsError otherwise); the embodiment and the dataset must be the ones the parts were made for.
     """
     root = Path(root)
-    emb = Embodiment.load(embodiment_yaml)
+    emb = load_embodiment(embodiment_yaml)
     keys = emb.source_keys()
     cols = read_columns(root, keys)
     n = len(cols["index"])

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_temporalflow.data.embodiment import Embodiment, EmbodimentError
+from lerobot_temporalflow.data.embodiment import Embodiment, EmbodimentError, is_scene_set, read_embodiment_file
 from lerobot_temporalflow.shipped_configs import shipped_config, shipped_names
 
 SCENE_SET_TOP_FIELDS = ("name", "scenes", "notes")
@@ -115,7 +115,7 @@ class SceneSet(Embodiment):
                 p = shipped_config(q.name)  # a user's scene set beside their data may name shipped members
             if not p.is_file():
                 raise err(f"scenes.embodiments.{scene}", f"embodiment file {p} does not exist")
-            m = Embodiment.load(p)
+            m = load_embodiment(p)
             if isinstance(m, SceneSet):
                 raise err(f"scenes.embodiments.{scene}", f"{p} is itself a scene set")
             members[str(scene)] = m
@@ -211,6 +211,13 @@ class SceneSet(Embodiment):
                 "from_task": self.from_task, "tasks": dict(sorted(self.task_table.items()))}
 
 
+def load_embodiment(path) -> Embodiment:
+    """An embodiment file or a scene set (an Embodiment whose camera and base are per episode), by path or a shipped
+    file's name (shipped_configs.resolve_config): how every labelling entry point reads its embodiment argument."""
+    path, raw = read_embodiment_file(path)
+    return (SceneSet if is_scene_set(raw) else Embodiment).from_dict(raw, path)
+
+
 def _shared_config(emb: Embodiment) -> dict:
     d = emb.config_dict()
     for k in PLACEMENT_FIELDS:
@@ -235,4 +242,4 @@ def _placement_hash(emb: Embodiment) -> str:
                  "T_world_base": pose.get("T_world_base")}
     return hashlib.sha256(json.dumps(placement, sort_keys=True, default=_jsonable).encode()).hexdigest()
 
-__all__ = ["SceneSet", "libero_language", "libero_task_scenes", "normalize_task"]
+__all__ = ["SceneSet", "libero_language", "libero_task_scenes", "load_embodiment", "normalize_task"]

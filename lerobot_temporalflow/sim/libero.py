@@ -493,9 +493,9 @@ def read_calibration(lerobot_env, size: int = IMAGE_SIZE) -> dict:
 
 def calibration_mismatch(yaml_path, calib: dict, atol: float = 1e-6) -> list[str]:
     """What in the embodiment file disagrees with the env (empty when it is right)."""
-    from lerobot_temporalflow.data.embodiment import Embodiment
+    from lerobot_temporalflow.data.scenes import load_embodiment
 
-    emb = Embodiment.load(yaml_path)
+    emb = load_embodiment(yaml_path)
     cam = calib["cameras"]["agentview"]
     out = []
     if emb.width != IMAGE_SIZE or emb.height != IMAGE_SIZE:
@@ -598,7 +598,7 @@ def main(argv=None) -> int:
     if args.cmd == "calibrate":
         env = make_lerobot_env(args.suite, args.task_id)
         env.reset(seed=0)
-        # an explicit --yaml stays as given (--write may create it); the check reads it through Embodiment.load
+        # an explicit --yaml stays as given (--write may create it); the check reads it through load_embodiment
         args.yaml = args.yaml or str(shipped_config(scene_embodiment(args.suite, args.task_id)))
         calib = read_calibration(env)
         env.close()

@@ -92,10 +92,11 @@ def draw_dataset_flow(dataset_root, out_png, *, rho: int = 8, frame: int | None 
     groups_of = None
     if link_groups is not None:
         from lerobot_temporalflow.data.embodiment import Embodiment
+        from lerobot_temporalflow.data.scenes import load_embodiment
 
         if embodiment is None:
             raise ValueError("draw_dataset_flow: link_groups needs the labels' embodiment")
-        emb = embodiment if isinstance(embodiment, Embodiment) else Embodiment.load(embodiment)
+        emb = embodiment if isinstance(embodiment, Embodiment) else load_embodiment(embodiment)
         cols = sorted({s.key for s in emb.joints.values() if s.key is not None})
         table = {k: np.asarray(ds.hf_dataset[k], dtype=np.float64).reshape(len(ds), -1) for k in cols}
         q_all = emb.joint_positions(table, ds.meta.features)  # (N, dof); the frames' own episodes do not matter

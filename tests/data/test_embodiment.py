@@ -6,6 +6,7 @@ from data_fixtures import LIBERO_YAML
 from lerobot_temporalflow.data.embodiment import Embodiment, EmbodimentError
 from lerobot_temporalflow.data.label_store import LabelStore
 from lerobot_temporalflow.data.labelling import label_dataset
+from lerobot_temporalflow.data.scenes import load_embodiment
 
 
 def _emb(tmp_path, edit):
@@ -162,7 +163,7 @@ def test_every_shipped_embodiment_and_the_generators_use_known_keys(tmp_path):
     files = sorted((REPO / "configs" / "embodiments").glob("*.yaml"))
     assert len(files) >= 7
     for f in files:
-        Embodiment.load(f)
+        load_embodiment(f)
     names = [f"robot0_joint{i}" for i in range(1, 8)] + ["gripper0_finger_joint1", "gripper0_finger_joint2"]
     calib = {"cameras": {"agentview": {"K": np.array([[309.0, 0, 128], [0, 309.0, 128], [0, 0, 1]]), "fovy_deg": 45.0,
                                        "T_cam_from_base": np.eye(4)}},

@@ -174,6 +174,7 @@ def _scene_set(tmp_path, members: dict, **scenes):
 
 def test_scene_set_file_is_validated(tmp_path):
     from lerobot_temporalflow.data.embodiment import Embodiment, EmbodimentError
+    from lerobot_temporalflow.data.scenes import load_embodiment
 
     tab = str(EMB_DIR / "libero_panda_agentview_eef.yaml")
     floor = str(EMB_DIR / "libero_panda_agentview_floor_eef.yaml")
@@ -182,14 +183,16 @@ def test_scene_set_file_is_validated(tmp_path):
     (tmp_path / "wide.yaml").write_text(yaml.safe_dump(other))
     with pytest.raises(EmbodimentError, match=r"field `scenes.embodiments.B`: .*wide.yaml differs from .*"
                                               r"libero_panda_agentview_eef.yaml \(scene A\) in `K`"):
-        Embodiment.load(_scene_set(tmp_path, {"A": tab, "B": str(tmp_path / "wide.yaml")}))
+        load_embodiment(_scene_set(tmp_path, {"A": tab, "B": str(tmp_path / "wide.yaml")}))
     with pytest.raises(EmbodimentError, match=r"field `scenes.from_tsk`: unknown field; allowed: from_task, "):
-        Embodiment.load(_scene_set(tmp_path, {"A": tab}, from_tsk="libero"))
+        load_embodiment(_scene_set(tmp_path, {"A": tab}, from_tsk="libero"))
     with pytest.raises(EmbodimentError, match=r"field `scenes.tasks.x`: scene 'C' is not one of"):
-        Embodiment.load(_scene_set(tmp_path, {"A": tab, "B": floor}, tasks={"x": "C"}))
+        load_embodiment(_scene_set(tmp_path, {"A": tab, "B": floor}, tasks={"x": "C"}))
     with pytest.raises(EmbodimentError, match=r"field `scenes.embodiments.A`: embodiment file .*nope.yaml does not"):
-        Embodiment.load(_scene_set(tmp_path, {"A": str(tmp_path / "nope.yaml")}))
-    s = Embodiment.load(_scene_set(tmp_path, {"A": tab, "B": floor}))
+        load_embodiment(_scene_set(tmp_path, {"A": str(tmp_path / "nope.yaml")}))
+    s = load_embodiment(_scene_set(tmp_path, {"A": tab, "B": floor}))
+    with pytest.raises(EmbodimentError, match=r"set.yaml is a scene set \(`scenes:`\): load it with .*load_embodiment"):
+        Embodiment.load(s.path)  # the one-file loader names the loader that reads both kinds
     assert s.source_keys() == ["observation.state", "task_index"]
     with pytest.raises(EmbodimentError, match="is a scene set: the camera depends on the episode's scene"):
         s.camera()
@@ -197,4 +200,4 @@ def test_scene_set_file_is_validated(tmp_path):
     moved = yaml.safe_load(open(floor))
     moved["joints_from_pose"]["T_world_base"][0][3] = -0.61
     (tmp_path / "moved.yaml").write_text(yaml.safe_dump(moved))
-    assert Embodiment.load(_scene_set(tmp_path, {"A": tab, "B": str(tmp_path / "moved.yaml")})).hash() != s.hash()
+    assert load_embodiment(_scene_set(tmp_path, {"A": tab, "B": str(tmp_path / "moved.yaml")})).hash() != s.hash()

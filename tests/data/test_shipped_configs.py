@@ -17,6 +17,7 @@ from data_fixtures import REPO, make_libero_like_dataset
 
 from lerobot_temporalflow import shipped_configs
 from lerobot_temporalflow.data.embodiment import Embodiment, EmbodimentError
+from lerobot_temporalflow.data.scenes import load_embodiment
 from lerobot_temporalflow.shipped_configs import resolve_config, shipped_config, shipped_names
 
 EMBODIMENTS = sorted(p.name for p in (REPO / "configs" / "embodiments").glob("*.yaml"))
@@ -28,11 +29,11 @@ def test_every_shipped_file_resolves_by_name_from_another_directory(tmp_path, mo
     assert shipped_names("embodiments") == EMBODIMENTS and shipped_names("train") == RECIPES
     for name in EMBODIMENTS:
         want = REPO / "configs" / "embodiments" / name
-        assert Embodiment.load(name).path.resolve() == want
+        assert load_embodiment(name).path.resolve() == want
         assert resolve_config(f"configs/embodiments/{name}") == resolve_config(Path(name).stem) == shipped_config(name)
     for name in RECIPES:
         assert resolve_config(name, "train").resolve() == REPO / "configs" / "train" / name
-    scenes = Embodiment.load("libero_panda_agentview_eef_scenes.yaml")
+    scenes = load_embodiment("libero_panda_agentview_eef_scenes.yaml")
     assert {m.path.resolve() for m in scenes.members.values()} == {
         REPO / "configs" / "embodiments" / f for f in yaml.safe_load(
             (REPO / "configs" / "embodiments" / "libero_panda_agentview_eef_scenes.yaml").read_text()
@@ -64,7 +65,7 @@ def test_a_user_scene_set_may_name_shipped_members(tmp_path, monkeypatch):
     (tmp_path / "mine_scenes.yaml").write_text(yaml.safe_dump({"scenes": {"from_task": "table", "embodiments": {
         "a": "libero_panda_agentview.yaml", "b": "libero_panda_agentview_floor.yaml"}, "tasks": {"reach": "a"}}}))
     monkeypatch.chdir(tmp_path)
-    s = Embodiment.load("mine_scenes.yaml")
+    s = load_embodiment("mine_scenes.yaml")
     assert s.members["b"].path == shipped_config("libero_panda_agentview_floor.yaml")
     assert s.scene_of("Reach.") == "a"
 
@@ -116,10 +117,10 @@ def _run(cmd, cwd, env, timeout=240) -> str:
 PROBE = """
 import json, sys
 import lerobot_temporalflow
-from lerobot_temporalflow.data.embodiment import Embodiment
+from lerobot_temporalflow.data.scenes import load_embodiment
 from lerobot_temporalflow.shipped_configs import resolve_config
 from lerobot_temporalflow.sim import aloha, libero
-scenes = Embodiment.load("libero_panda_agentview_eef_scenes.yaml")
+scenes = load_embodiment("libero_panda_agentview_eef_scenes.yaml")
 print(json.dumps({"package": lerobot_temporalflow.__file__, "recipe": str(resolve_config("libero.yaml", "train")),
                   "members": sorted({str(m.path) for m in scenes.members.values()}),
                   "recorders": [str(aloha.EMBODIMENT), str(libero.EMBODIMENT_YAML)],

@@ -26,14 +26,13 @@ def test_libero_recipe_names_lerobots_dataset_and_the_labelling_command_that_fit
     (that file labelling LeRobot's LIBERO layout, suites mixed, is tests/data/test_scenes.py)."""
     import re
 
-    from lerobot_temporalflow.data.embodiment import Embodiment
-    from lerobot_temporalflow.data.scenes import SceneSet
+    from lerobot_temporalflow.data.scenes import SceneSet, load_embodiment
 
     text = (RECIPES / "libero.yaml").read_text()
     cfg = draccus.parse(TrainPipelineConfig, config_path=str(RECIPES / "libero.yaml"), args=[])
     assert cfg.dataset.repo_id == "HuggingFaceVLA/libero"  # what LeRobot's docs fine-tune pi0.5 on
     (repo, emb_file), = re.findall(r"^#\s+lerobot-temporalflow-label (\S+) (\S+)$", text, re.M)
     assert repo == cfg.dataset.repo_id
-    emb = Embodiment.load(RECIPES.parents[1] / emb_file)
+    emb = load_embodiment(RECIPES.parents[1] / emb_file)
     assert isinstance(emb, SceneSet) and emb.pose is not None  # scene per episode, joints from the eef pose
     assert emb.camera_key == cfg.policy.history_camera == "observation.images.image"

@@ -47,9 +47,9 @@ def _pose_diff(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
 
 def _kitchen_member():
     """The embodiment the labeller gives a kitchen episode: the scene set's member for the kitchen class."""
-    from lerobot_temporalflow.data.embodiment import Embodiment
+    from lerobot_temporalflow.data.scenes import load_embodiment
 
-    scenes = Embodiment.load(SCENES_YAML)
+    scenes = load_embodiment(SCENES_YAML)
     return scenes, scenes.member(KITCHEN)
 
 
