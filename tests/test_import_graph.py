@@ -1,0 +1,118 @@
+"""The package's import graph has no cycles: every `import` / `from ... import` in every module of
+`lerobot_temporalflow` (at module level and inside functions: a lazy import is an edge too), resolved to the
+package's own modules. A simulator adapter does not import the experiment that uses it; a loader does not import
+the module that imports it back."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import lerobot_temporalflow
+
+PACKAGE = "lerobot_temporalflow"
+ROOT = Path(lerobot_temporalflow.__file__).resolve().parent
+
+
+def package_modules(root: Path = ROOT, package: str = PACKAGE) -> dict[str, Path]:
+    """Dotted module name -> file, for every `.py` under `root` (a package is its `__init__.py`)."""
+    modules = {}
+    for path in sorted(root.rglob("*.py")):
+        parts = list(path.relative_to(root).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        modules[".".join([package, *parts])] = path
+    return modules
+
+
+def _resolve_relative(module: str, is_package: bool, level: int, name: str | None) -> str:
+    """The absolute name of `from <level dots><name> import ...` written in `module`."""
+    base = module.split(".") if is_package else module.split(".")[:-1]
+    if level > 1:
+        base = base[: len(base) - (level - 1)]
+    return ".".join([*base, name] if name else base)
+
+
+def _owning_module(name: str, modules: dict[str, Path]) -> str | None:
+    """`name` if it is a module of the package, else its longest prefix that is one (None outside the package)."""
+    while name:
+        if name in modules:
+            return name
+        name = name.rpartition(".")[0]
+    return None
+
+
+def import_edges(modules: dict[str, Path]) -> dict[str, set[str]]:
+    """module -> the package modules it imports. `import a.b.c` imports `a.b.c`; `from a.b import c` imports the
+    submodule `a.b.c` when there is one, else `a.b` (a name defined there). A package is its `__init__.py`."""
+    edges: dict[str, set[str]] = {m: set() for m in modules}
+    for module, path in modules.items():
+        is_package = path.name == "__init__.py"
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            targets = []
+            if isinstance(node, ast.Import):
+                targets = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                source = (_resolve_relative(module, is_package, node.level, node.module) if node.level
+                          else node.module)
+                for alias in node.names:
+                    sub = f"{source}.{alias.name}"
+                    targets.append(sub if sub in modules else source)
+            for target in targets:
+                owner = _owning_module(target, modules)
+                if owner is not None and owner != module:
+                    edges[module].add(owner)
+    return edges
+
+
+def find_cycles(edges: dict[str, set[str]]) -> list[list[str]]:
+    """Every elementary cycle reachable in a DFS, each once, as [a, b, ..., a] starting at its smallest node."""
+    cycles: set[tuple[str, ...]] = set()
+    for start in sorted(edges):
+        # DFS from `start` through nodes greater than it only: each cycle is found from its smallest node.
+        stack = [(start, iter(sorted(edges[start])))]
+        path = [start]
+        on_path = {start}
+        while stack:
+            node, children = stack[-1]
+            child = next(children, None)
+            if child is None:
+                stack.pop()
+                on_path.discard(path.pop())
+            elif child == start:
+                cycles.add((*path, start))
+            elif child > start and child not in on_path:
+                stack.append((child, iter(sorted(edges.get(child, ())))))
+                path.append(child)
+                on_path.add(child)
+    return [list(c) for c in sorted(cycles)]
+
+
+def test_the_cycle_finder_finds_cycles_in_a_synthetic_graph():
+    edges = {"a": {"b"}, "b": {"c"}, "c": {"a", "d"}, "d": {"d2"}, "d2": {"d"}, "e": {"a"}}
+    assert find_cycles(edges) == [["a", "b", "c", "a"], ["d", "d2", "d"]]
+    assert find_cycles({"a": {"b"}, "b": {"c"}, "c": set()}) == []
+
+
+def test_the_edge_reader_sees_lazy_relative_and_from_imports(tmp_path):
+    pkg = tmp_path / "pkg"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("from .a import thing\n")
+    (pkg / "a.py").write_text("def f():\n    from pkg.sub import b\n")
+    (pkg / "sub" / "__init__.py").write_text("")
+    (pkg / "sub" / "b.py").write_text("from .. import a\nfrom ..a import f\nimport os\nimport pkg.sub\n")
+    (pkg / "sub" / "c.py").write_text("from pkg.sub import NAME\n")
+    modules = package_modules(pkg, "pkg")
+    edges = import_edges(modules)
+    assert edges == {"pkg": {"pkg.a"}, "pkg.a": {"pkg.sub.b"}, "pkg.sub": set(), "pkg.sub.b": {"pkg.a", "pkg.sub"},
+                     "pkg.sub.c": {"pkg.sub"}}
+    assert find_cycles(edges) == [["pkg.a", "pkg.sub.b", "pkg.a"]]
+
+
+def test_the_package_has_no_import_cycles():
+    modules = package_modules()
+    assert f"{PACKAGE}.sim.so101" in modules and f"{PACKAGE}.data.embodiment" in modules  # the walk saw the tree
+    edges = import_edges(modules)
+    assert f"{PACKAGE}.data.label_store" in edges[f"{PACKAGE}.data"]  # and read the imports
+    cycles = find_cycles(edges)
+    assert not cycles, "import cycles:\n" + "\n".join(" -> ".join(c) for c in cycles)
