@@ -15,15 +15,15 @@ start) takes features and the full prefix pass, exactly as without ``prepare``.
 
 At an episode start the missing history is the earliest frame, marked invalid (``is_pad``) exactly as LeRobot's
 dataset clamps indices and sets ``_is_pad`` (``LeRobotDataset._get_query_indices``). Frames older than the longest
-offset (plus ``max_lag``) are evicted, and features (and prepared K/V) are kept only where some scheduled replan
-reads them, so memory does not grow with the episode. Both modes call the same ``encode`` on the same (B, C, H, W)
+offset are evicted, and features (and prepared K/V) are kept only where some scheduled replan reads them, so
+memory does not grow with the episode. Both modes call the same ``encode`` on the same (B, C, H, W)
 frame, so their features are bitwise identical; with ``prepare`` the actions agree with naive's to float summation
 order (max |delta| <= 1e-5 in fp32, tests/inference/test_background_pass.py).
 
-Replans normally follow the chunk schedule (``select_action``: every ``n_action_steps`` steps from step 0). A
-caller with its own schedule (the policy server replans on whichever observation it picks) passes ``t`` to
-``history_at_replan`` and ``max_lag`` > 0; a history feature the worker did not precompute is then encoded on the
-critical path (counted in ``encodes_on_critical_path``), never read wrong.
+A replan reads the history of the latest observed step. Replans normally follow the chunk schedule
+(``select_action``: every ``n_action_steps`` steps from step 0); at a replan off it (a repeated
+``predict_action_chunk``) a history feature the worker did not precompute is encoded on the critical path (counted
+in ``encodes_on_critical_path``), never read wrong.
 """
 
 from __future__ import annotations
@@ -80,7 +80,6 @@ class HistoryCache:
         offsets: tuple[int, ...],
         n_action_steps: int,
         mode: str = "async",
-        max_lag: int = 0,
         prepare: Callable[[Tensor, int], Any] | None = None,
     ):
         if mode not in ("async", "naive"):
@@ -89,20 +88,17 @@ class HistoryCache:
             raise ValueError(f"n_action_steps={n_action_steps}: must be >= 1")
         if not offsets or min(offsets) <= 0:
             raise ValueError(f"history offsets {offsets!r}: expected positive frame offsets")
-        if max_lag < 0:
-            raise ValueError(f"max_lag={max_lag}: must be >= 0")
         self.encode = encode
         # (features (B, N, D), history index) -> that frame's background-pass result; async mode only.
         self.prepare = prepare if mode == "async" else None
         self.offsets = tuple(int(o) for o in offsets)  # prefix order, e.g. (15, 8)
         self.n_action_steps = int(n_action_steps)
         self.mode = mode
-        # How many steps a replan may lag behind the latest observation (0: replans at the latest step only).
-        self.max_lag = int(max_lag)
         self._executor: ThreadPoolExecutor | None = None
         self._finalizer = None
         self._stream = None  # the worker's CUDA stream, created with the first CUDA frame
-        # observe / history_at_replan may come from different threads (the policy server's gRPC handlers).
+        # observe / history_at_replan may come from different threads (a caller's control loop and its inference
+        # thread): one lock keeps the episode's state consistent. Worker jobs never touch it (see _submit).
         self._lock = threading.RLock()
         self.reset()
 
@@ -187,22 +183,22 @@ class HistoryCache:
         return steps, prepared
 
     def _oldest_readable(self) -> int:
-        """No replan, on schedule or lagging by up to max_lag, reads a frame older than this."""
-        return self.step - 1 - self.max_lag - max(self.offsets)
+        """No replan, on schedule or not, reads a frame older than this (a replan reads the latest step's history)."""
+        return self.step - 1 - max(self.offsets)
 
     def _evict(self) -> None:
         oldest = self._oldest_readable()
         needed_steps, needed_prepared = self._scheduled_needs()
-        # Frames of the last max(offsets) (+ max_lag) steps stay, so a replan off the schedule (a repeated
+        # Frames of the last max(offsets) steps stay, so a replan off the schedule (a repeated
         # predict_action_chunk) re-encodes what it reads; features and prepared K/V only where a scheduled replan
         # reads them. (a padded source reads frame 0 only while oldest <= 0, so s >= oldest covers it)
         for s in [s for s in self.frames if s < oldest]:
             del self.frames[s]
         for s in list(self.features):
-            if s < oldest or (self.max_lag == 0 and s not in needed_steps):
+            if s < oldest or s not in needed_steps:
                 del self.features[s]
         for key in list(self.prepared):
-            if key[0] < oldest or (self.max_lag == 0 and key not in needed_prepared):
+            if key[0] < oldest or key not in needed_prepared:
                 del self.prepared[key]
 
     def _raise_worker_error(self) -> None:
@@ -326,7 +322,7 @@ class HistoryCache:
             return out
         if entry is not None:
             return entry
-        # off the schedule (a repeated predict_action_chunk, a lagging replan): computed here, never read wrong
+        # off the schedule (a repeated predict_action_chunk): computed here, never read wrong
         self.prepares_on_critical_path += 1
         with torch.no_grad():
             out = self.prepare(self._feature(s), h)
@@ -336,28 +332,23 @@ class HistoryCache:
     def _encode_now(self, s: int) -> Tensor:
         if s not in self.frames:
             raise RuntimeError(
-                f"history frame of step {s} was evicted or never observed (latest step {self.step - 1}, "
-                f"max_lag={self.max_lag}): a replan may lag the latest observation by at most max_lag steps"
+                f"history frame of step {s} was evicted or never observed (latest step {self.step - 1}): a replan "
+                f"reads the history of the latest step"
             )
         self.encodes_on_critical_path += 1
         with torch.no_grad():
             return self.encode(self.frames[s])
 
-    def history_at_replan(self, t: int | None = None) -> ReplanHistory:
-        """What a replan at step t (default: the latest) reads: prepared K/V or features, is_pad, source steps."""
+    def history_at_replan(self) -> ReplanHistory:
+        """What a replan at the latest observed step reads: prepared K/V or features, is_pad, source steps."""
         with self._lock:
-            return self._history_at_replan(t)
+            return self._history_at_replan()
 
-    def _history_at_replan(self, t: int | None) -> ReplanHistory:
+    def _history_at_replan(self) -> ReplanHistory:
         self._raise_worker_error()
         if self.step == 0:
             raise RuntimeError("history_at_replan() before any observation")
-        latest = self.step - 1
-        t = latest if t is None else int(t)
-        if not latest - self.max_lag <= t <= latest:
-            raise ValueError(
-                f"replan at step {t}: the cache holds steps up to {latest} and allows a lag of max_lag={self.max_lag}"
-            )
+        t = self.step - 1
         sources = [self.source_step(t, rho) for rho in self.offsets]
         steps = [s for s, _ in sources]
         padded = any(pad for _, pad in sources)

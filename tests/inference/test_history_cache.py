@@ -192,21 +192,19 @@ def test_no_worker_thread_outlives_the_cache():
         assert live_workers() == [], end
 
 
-def test_lagging_replan_with_max_lag_reads_the_requested_step():
-    """The policy server replans on the observation it picked, which may be older than the latest one."""
-    cache = HistoryCache(encode, OFFSETS, 16, "async", max_lag=4)
+def test_replans_on_an_irregular_schedule_read_the_latest_step():
+    """A caller with its own schedule (repeated predict_action_chunk calls) replans at the latest observation: each
+    replan reads what the dataset yields at that step, the frames the worker did not precompute encoded on the spot."""
+    cache = HistoryCache(encode, OFFSETS, 16, "async")
     for s in range(40):
         cache.observe(frame_of(s))
-        if s in (0, 3, 21, 22, 39):  # an irregular schedule, lagging by 3 behind the latest observation
-            t = max(0, s - 3)
-            feats, is_pad, sources = unpack(cache.history_at_replan(t))
-            expected = [dataset_source(t, rho) for rho in OFFSETS]
+        if s in (0, 3, 21, 22, 39):  # an irregular schedule; the replan's step is the one just observed
+            feats, is_pad, sources = unpack(cache.history_at_replan())
+            expected = [dataset_source(s, rho) for rho in OFFSETS]
             assert sources == [src for src, _ in expected]
             assert all(torch.equal(feats[:, h], encode(frame_of(src))) for h, (src, _) in enumerate(expected))
             assert is_pad[0].tolist() == [pad for _, pad in expected]
-    assert cache.num_entries <= 2 * (max(OFFSETS) + 1 + 4)
-    with pytest.raises(ValueError, match="max_lag=4"):
-        cache.history_at_replan(39 - 5)
+    assert cache.num_entries <= 2 * (max(OFFSETS) + 1)
     cache.close()
 
 
