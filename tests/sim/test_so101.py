@@ -13,15 +13,16 @@ from lerobot_temporalflow.data.embodiment import Embodiment  # noqa: E402
 from lerobot_temporalflow.flow.camera import Camera  # noqa: E402
 from lerobot_temporalflow.flow.policy_plane import ImageTransform  # noqa: E402
 from lerobot_temporalflow.flow.render import Renderer  # noqa: E402
+from lerobot_temporalflow.shipped_configs import shipped_config  # noqa: E402
 from lerobot_temporalflow.sim import so101_env  # noqa: E402
 from lerobot_temporalflow.sim.so101 import (  # noqa: E402
     CAMERA_KEY,
     RECORDING_META,
-    SIM_YAML,
     embodiment_yaml_text,
     front_camera_calibration,
 )
 
+SIM_YAML = shipped_config("so101_front.yaml")  # the recorder's embodiment at 128 px
 
 
 def _load(root: Path):
