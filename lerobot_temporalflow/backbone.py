@@ -4,7 +4,7 @@
 ``tiny`` run the very same constructors (``PI05Pytorch.__init__`` -> ``PaliGemmaWithExpertModel.__init__``) with
 smaller sizes: LeRobot reads the Gemma widths from ``get_gemma_config`` and hard-codes the So400m vision tower and
 the 257k vocabulary into the HF configs it hands to ``PaliGemmaForConditionalGenerationWithPiGemma`` /
-``PiGemmaForCausalLM`` (modeling_pi05.py:384-419 in 0.7.1). ``sized_pi05`` substitutes exactly those three names
+``PiGemmaForCausalLM`` (``PaliGemmaWithExpertModel.__init__``). ``sized_pi05`` substitutes exactly those three names
 of ``modeling_pi05`` while a model is built, so every attribute a LeRobot release adds to its constructors
 (``precision``, ``fp32_joint_attention``, MEM's ``proprio_history_proj`` ...) is set by LeRobot's own code. This
 module is the one place that touches pi05's construction internals: a port to a new LeRobot release starts here.
@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from lerobot.policies.pi05 import modeling_pi05
 from lerobot.policies.pi05.modeling_pi05 import GemmaConfig
 
-PI05_VOCAB_SIZE = 257152  # modeling_pi05.py:386
+PI05_VOCAB_SIZE = 257152  # hard-coded in modeling_pi05.PaliGemmaWithExpertModel.__init__
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ from .temporal.attention_layout import HISTORY_MODES
 MODEL_SIZES = ("full", "small", "tiny")
 HISTORY_CACHES = ("async", "naive")
 ATTENTION_KERNELS = ("block_sparse", "dense")
-PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"  # pi05's (gated) tokenizer, processor_pi05.py:139
+PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"  # pi05's (gated) tokenizer, PI05Config.text_tokenizer_name
 CHAR_TOKENIZER = "lerobot_temporalflow/char-tokenizer"  # built in code, needs no download (tokenization.py)
 
 

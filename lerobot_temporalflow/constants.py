@@ -1,6 +1,6 @@
 """Names shared by the label pipeline (producer) and the policy (consumer).
 
-They are a contract with external tools: keep them exactly (issue #2/#3)."""
+They are a contract with external tools: keep them exactly."""
 
 FLOW_INTERVALS: tuple[int, ...] = (15, 8)  # rho, paper §III-B; also the default history offsets
 POLICY_IMAGE_SIZE = 224  # pi05's policy plane (resize-with-pad target)

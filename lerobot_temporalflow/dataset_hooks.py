@@ -3,7 +3,7 @@
 Two hooks on ``lerobot.datasets.factory`` (both called through that module's globals by ``make_dataset`` and
 ``make_train_eval_datasets``, which ``lerobot-train`` uses):
 
-- ``resolve_delta_timestamps``: 0.7's per-modality ``image_observation_delta_indices`` (factory.py:62-86) apply to
+- ``resolve_delta_timestamps``: in LeRobot's own, 0.7's per-modality ``image_observation_delta_indices`` apply to
   *every* image key, so they cannot say "the history camera only at [-15, -8, 0]": every camera would decode three
   video frames per sample. For a TemporalFlowConfig only the history camera gets its offsets; everything else stays
   single-frame. The history camera is named in the policy's feature names, i.e. after ``--rename_map``.

@@ -34,9 +34,9 @@ _LOADING_CHECKPOINT = contextvars.ContextVar("temporalflow_loading_checkpoint", 
 
 
 def to_siglip_input(img: Tensor, resolution: tuple[int, int]) -> Tensor:
-    """(B, C, H, W) in [0, 1] -> (B, C, 224, 224) in [-1, 1], as PI05Policy._preprocess_images does for one image
-    (modeling_pi05.py:975-996). The resize is the policy-plane mapping the flow labels are computed on
-    (flow.policy_plane.transform_image), so history pixels and label patches line up by construction."""
+    """(B, C, H, W) in [0, 1] -> (B, C, 224, 224) in [-1, 1], as PI05Policy._preprocess_images does for one image.
+    The resize is the policy-plane mapping the flow labels are computed on (flow.policy_plane.transform_image), so
+    history pixels and label patches line up by construction."""
     plane = transform_image(img.to(torch.float32), ImageTransform(size=resolution[0]))
     return plane * 2.0 - 1.0
 
@@ -44,7 +44,7 @@ def to_siglip_input(img: Tensor, resolution: tuple[int, int]) -> Tensor:
 class TemporalFlowPolicy(PI05Policy):
     config_class = TemporalFlowConfig
     name = "temporalflow"
-    model_class = TemporalFlowPytorch  # PI05Policy.__init__ builds self.model from this (modeling_pi05.py:1086)
+    model_class = TemporalFlowPytorch  # PI05Policy.__init__ builds self.model from this
     use_native_pretrained_loader = True
 
     def __init__(self, config: TemporalFlowConfig, dataset_meta=None, **kwargs):
@@ -211,7 +211,7 @@ class TemporalFlowPolicy(PI05Policy):
         noise = self.model.sample_noise(actions.shape, actions.device)
         time = self.model.sample_time(actions.shape[0], actions.device)
         # Training-time RTC's clean prefix and padded steps past the episode end leave the action loss, exactly as
-        # PI05Policy.forward (modeling_pi05.py:1560-1600).
+        # PI05Policy.forward.
         prefix_mask = _sample_training_rtc_prefix_mask(
             actions.shape[0], actions.shape[1], self.config.rtc_training_max_delay, actions.device
         )
@@ -263,9 +263,9 @@ class TemporalFlowPolicy(PI05Policy):
 
     def _grad_share_due(self) -> bool:
         """Every grad_share_freq-th training forward. lerobot-train runs one forward per step (without gradient
-        accumulation) and logs the window's average of each reported metric at step % log_freq == 0
-        (lerobot_train.py:876), so with grad_share_freq = log_freq every logged window holds one measurement
-        whatever step the run resumed from."""
+        accumulation) and logs the window's average of each reported metric at step % log_freq == 0 (``is_log_step``
+        in lerobot_train.train), so with grad_share_freq = log_freq every logged window holds one measurement whatever
+        step the run resumed from."""
         if not (self.config.grad_share_freq and self.training and torch.is_grad_enabled()):
             return False
         self._train_forwards = getattr(self, "_train_forwards", 0) + 1
@@ -273,7 +273,7 @@ class TemporalFlowPolicy(PI05Policy):
 
     def grad_share(self, action_term: Tensor, temp_term: Tensor | None) -> dict[str, float]:
         """How much gradient lambda*L_temp and L_action each send into the queries and into the VLM's last layer
-        (issue 12: is the flow term doing anything?). grad_share_temp_* = |g_temp| / (|g_temp| + |g_action|),
+        (is the flow term doing anything?). grad_share_temp_* = |g_temp| / (|g_temp| + |g_action|),
         exactly 0 when the objective has no flow term (lambda = 0 or no queries). The two autograd.grad calls keep
         the graph, so the training backward that follows is unchanged and .grad is never touched."""
         sites = {}

@@ -1,4 +1,4 @@
-"""make_temporalflow_pre_post_processors: pi05's pipeline (processor_pi05.py:91-155) with two changes.
+"""make_temporalflow_pre_post_processors: pi05's pipeline (``make_pi05_pre_post_processors``) with two changes.
 
 1. ``temporalflow_select_current_frame`` right after batching: any non-history observation that arrives with a time
    axis (LeRobot 0.6.1 gives every ``observation.*`` key the history offsets unless the plugin's dataset hook is

@@ -1,5 +1,5 @@
 """The simulator's own robot segmentation, recorded next to a simulated dataset: the reference the calibration check
-compares its rendered silhouette with (issue 15 §3, "in simulation, also IoU against the simulator's segmentation").
+compares its rendered silhouette with (in simulation, the IoU against the simulator's segmentation).
 
 A simulation recorder knows, for every frame it writes, which pixels of the camera image show the robot (MuJoCo's
 segmentation render of the robot's visual geoms). It stores them at the dataset's image resolution and orientation

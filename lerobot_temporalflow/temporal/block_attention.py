@@ -2,7 +2,7 @@
 
 Under the temporal layout most of the ``(T, T)`` may-attend matrix is false: P_std never reads the 514 appended
 tokens, each history frame reads only itself, and actions skip V8/V15. pi05's joint pass
-(``modeling_pi05.compute_layer_complete`` -> transformers' gemma ``eager_attention_forward``, modeling_gemma.py:210)
+(``modeling_pi05.compute_layer_complete`` -> transformers' ``modeling_gemma.eager_attention_forward``)
 still multiplies every query with every key and then adds -2.4e38 to the masked logits; at CPU widths that quadratic
 term is most of a training step. Given the token group of every position, the rows of one group only need the key
 columns their rule allows, so each block of rows is evaluated over those columns alone:
@@ -138,7 +138,7 @@ def _repeat_kv(x: Tensor, n_rep: int) -> Tensor:
 
 
 def blockwise_attention(module, query, key, value, attention_mask, scaling, plan: BlockPlan, dropout: float = 0.0):
-    """eager_attention_forward (modeling_gemma.py:210) restricted to ``plan``'s blocks.
+    """transformers' ``modeling_gemma.eager_attention_forward`` restricted to ``plan``'s blocks.
 
     query (B, H, Tq, D), key/value (B, H_kv, Tk, D), attention_mask (B, 1, Tq, Tk) additive or None.
     Returns (attn_output (B, Tq, H, D), None): the caller (compute_layer_complete) ignores the weights.
@@ -185,9 +185,9 @@ def dispatch_attention(module, query, key, value, attention_mask, scaling=None, 
 
 def joint_attention(self_attn, query, key, value, attention_mask, scaling, part: str,
                     plan: BlockPlan | None = None) -> Tensor:
-    """pi05's ``attention_fn`` hook of the joint layer (``compute_layer_complete``'s ``attend``, modeling_pi05.py:265
-    in 0.7.1): the plan's blocks, or transformers' eager kernel (pi05's default) without one. ``part`` is
-    "vlm"/"action" only under knowledge insulation, whose split rows the plan does not describe: eager there.
+    """pi05's ``attention_fn`` hook of the joint layer (``modeling_pi05.compute_layer_complete``'s ``attend``): the
+    plan's blocks, or transformers' eager kernel (pi05's default) without one. ``part`` is "vlm"/"action" only under
+    knowledge insulation, whose split rows the plan does not describe: eager there.
     ``plan``: bound by the caller (functools.partial) so that a gradient-checkpointing recompute, which runs in
     backward outside block_sparse_attention's context, evaluates the same blocks; None: the active plan."""
     from transformers.models.gemma import modeling_gemma
