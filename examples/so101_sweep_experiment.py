@@ -391,7 +391,8 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=Path("outputs/sweep"))
     p.add_argument("--rows", nargs="+", default=list(ROWS), choices=list(ROWS))
-    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--seeds", type=int, default=3, help="seeds 0 .. N-1 of every row")
+    p.add_argument("--only-seeds", type=int, nargs="+", default=None, help="these seeds instead of --seeds")
     p.add_argument("--episodes", type=int, default=40)
     p.add_argument("--heldout-episodes", type=int, default=5)
     p.add_argument("--data-seed", type=int, default=0)
@@ -420,7 +421,8 @@ def main(argv=None):
         print(picture(root, a.picture))
         return None
     prepare_data(root, a)
-    order = [(row, seed) for seed in range(a.seeds) for row in a.rows]  # every row's seed 0 first
+    seeds = a.only_seeds if a.only_seeds is not None else range(a.seeds)
+    order = [(row, seed) for seed in seeds for row in a.rows]  # every row's seed 0 first
     with ThreadPoolExecutor(max_workers=a.jobs) as pool:
         results = list(pool.map(lambda rs: row_seed(root, rs[0], rs[1], a), order))
     text = table(root, a.results or None)
