@@ -102,7 +102,8 @@ def measure_stage(run: Path, ckpt: Path, heldout: Path, a) -> dict:
     out = run / "heldout.json"
     if not out.is_file():
         run_logged(["nice", "-n", str(a.nice), sys.executable, __file__, "measure", f"--checkpoint={ckpt}",
-                    f"--heldout={heldout}", f"--train={heldout.parent / 'train'}", f"--json={out}"], run / "heldout.log")
+                    f"--heldout={heldout}", f"--train={heldout.parent / 'train'}", f"--json={out}"],
+                   run / "heldout.log")
     return json.loads(out.read_text())
 
 
@@ -210,10 +211,12 @@ def measure(checkpoint: Path, heldout: Path, train: Path | None = None, seed: in
     err, fm = np.asarray(err), np.asarray(fm)
     targets, valids, noises, times = (np.concatenate(v) for v in (targets, valids, noises, times))
     # The bounds, in the units of the policy's loss (its normalized actions, as the batch carries them)
-    groups = so101_sweep.twin_groups(so101_sweep.load_frames(heldout, cfg.chunk_size)["keys"])
+    recording = so101_sweep.load_frames(heldout, cfg.chunk_size)  # read once: the groups and the proof
+    groups = so101_sweep.twin_groups(recording["keys"])
     fm_bound = so101_sweep.flow_matching_bound(targets, noises, times, valids, groups)
     mse_bound = so101_sweep.within_group_error(targets, valids[..., None], groups)
-    proof = so101_sweep.single_frame_bound(heldout, train, chunk_size=cfg.chunk_size) if train else None
+    proof = so101_sweep.single_frame_bound(heldout, train, chunk_size=cfg.chunk_size, frames=recording) \
+        if train else None
 
     def split(mask):
         return {"flow_matching_loss": float(fm[mask].mean()), "flow_matching_bound": float(fm_bound[mask].mean()),

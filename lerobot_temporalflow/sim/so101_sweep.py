@@ -441,7 +441,7 @@ def phase_policy_error(train: dict, test: dict, normalize, with_direction: bool)
     return _chunk_error(normalize(pred), normalize(test["chunks"]), test["valid"])
 
 
-def single_frame_bound(root, train_root=None, normalize=None, chunk_size: int = 16) -> dict:
+def single_frame_bound(root, train_root=None, normalize=None, chunk_size: int = 16, frames: dict | None = None) -> dict:
     """The ambiguity of a recording, computed from its frames.
 
     - ``bound``: mean over the flagged frames of the within-group squared error (within_group_error over groups of
@@ -450,9 +450,9 @@ def single_frame_bound(root, train_root=None, normalize=None, chunk_size: int = 
     - with ``train_root``: phase_policy_error fitted on that recording, given the pose index alone (a single-frame
       policy: it cannot beat the bound) and given the true phase, pose index and direction (it should reach ~0).
     ``normalize``: a function applied to the action chunks first (the policy's action normalization, so the numbers
-    are in the units of the policy's loss); None: radians."""
+    are in the units of the policy's loss); None: radians. ``frames``: ``root`` already read by load_frames."""
     norm = normalize or (lambda a: a)
-    test = load_frames(root, chunk_size)
+    test = frames if frames is not None else load_frames(root, chunk_size)
     flags, chunks = test["flags"], test["chunks"]
     groups = twin_groups(test["keys"])
     err = within_group_error(norm(chunks), test["valid"][..., None], groups)
