@@ -99,15 +99,11 @@ def main(argv=None) -> None:
     p.add_argument("--warmup", type=int, default=1, help="chunks per episode left out of the timing")
     a = p.parse_args(argv)
 
-    import draccus
     from lerobot.inference import ObservationSnapshot
-    from lerobot.remote_inference import load_deployment
 
     from lerobot_temporalflow.inference import certs
-    from lerobot_temporalflow.inference.remote_server import TemporalFlowServerConfig, as_server_config, \
-        declare_history_features
-    from tests.inference.test_remote import BIN, free_port, history_of, save_checkpoint, scene_frame, scene_steps, \
-        server_args
+    from tests.inference.test_remote import BIN, free_port, history_of, local_runner, save_checkpoint, scene_frame, \
+        scene_steps, server_args
     from tests.inference.test_remote_tls import Launched, robot_tls, tls_server_args
     from tests.policy.tiny import make_dataset
 
@@ -118,8 +114,7 @@ def main(argv=None) -> None:
     certs.make_lab(lab, ["127.0.0.1"], ["robot"])
     frames = [scene_frame(s) for s in scene_steps(a.ticks)]
 
-    cfg = draccus.parse(TemporalFlowServerConfig, args=server_args(ckpt, free_port()))
-    runner = load_deployment(declare_history_features(as_server_config(cfg)))[0]
+    runner = local_runner(ckpt)
 
     def local_predicts(k: int) -> list[float]:
         out = []

@@ -138,18 +138,22 @@ def server(seeded_checkpoint, tmp_path_factory):
         srv.stop()
 
 
-@pytest.fixture(scope="module")
-def reference_runner(seeded_checkpoint):
-    """LeRobot's PolicyRunner on the same checkpoint in this process, loaded exactly as the server loads it."""
+def local_runner(checkpoint):
+    """LeRobot's PolicyRunner on `checkpoint` in this process, loaded exactly as the server loads it."""
     from lerobot.remote_inference import load_deployment
 
     from lerobot_temporalflow.inference.remote_server import TemporalFlowServerConfig, as_server_config, \
         declare_history_features
     import draccus
 
-    cfg = draccus.parse(TemporalFlowServerConfig, args=server_args(seeded_checkpoint, free_port()))
+    cfg = draccus.parse(TemporalFlowServerConfig, args=server_args(checkpoint, free_port()))
     runner, _ = load_deployment(declare_history_features(as_server_config(cfg)))
     return runner
+
+
+@pytest.fixture(scope="module")
+def reference_runner(seeded_checkpoint):
+    return local_runner(seeded_checkpoint)
 
 
 def remote_config(endpoint: str, **overrides):

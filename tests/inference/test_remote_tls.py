@@ -37,6 +37,7 @@ from tests.inference.test_remote import (
     action_feature,
     free_port,
     history_of,
+    local_runner,
     reference_chunk,
     remote_rollout_args,
     robot_features,
@@ -284,14 +285,7 @@ def tls_server(checkpoint, lab, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def reference_runner(checkpoint):
-    import draccus
-    from lerobot.remote_inference import load_deployment
-
-    from lerobot_temporalflow.inference.remote_server import TemporalFlowServerConfig, as_server_config, \
-        declare_history_features
-
-    cfg = draccus.parse(TemporalFlowServerConfig, args=server_args(checkpoint, free_port()))
-    return load_deployment(declare_history_features(as_server_config(cfg)))[0]
+    return local_runner(checkpoint)
 
 
 def run_episode(engine, frames, *, on_tick=None, until_failed=False, max_s=None):
