@@ -193,9 +193,14 @@ class TemporalFlowPytorch(PI05Pytorch):
         """
         bsize = std_pad_masks.shape[0]
         std = torch.cumsum(std_pad_masks, dim=1) - 1  # (B, P_std), pi05's
-        temporal = (self.std_prefix_len + temporal_slots.to(std.device))[None].expand(bsize, -1)  # (B, K)
+        temporal = self.temporal_positions(temporal_slots, bsize, std.device)  # (B, K)
         actions = std_pad_masks.sum(dim=1, keepdim=True) + torch.arange(suffix_len, device=std.device)[None]
         return torch.cat([std, temporal, actions], dim=1)
+
+    def temporal_positions(self, temporal_slots: Tensor, bsize: int, device) -> Tensor:
+        """(B, K) RoPE positions of the appended block's slots: slot k at ``std_prefix_len + k`` (the one place the
+        rule is written; position_ids and the background pass both use it)."""
+        return (self.std_prefix_len + temporal_slots.to(device))[None].expand(bsize, -1)
 
     def _num_image_tokens(self, image: Tensor) -> int:
         patch = self.paligemma_with_expert.paligemma.config.vision_config.patch_size
@@ -354,8 +359,8 @@ class TemporalFlowPytorch(PI05Pytorch):
         group = self.temporal.groups()[index]
         groups = torch.full((n_patch,), int(group), device=features.device)
         pads = torch.ones(bsize, n_patch, dtype=torch.bool, device=features.device)
-        slots = torch.arange(index * n_patch, (index + 1) * n_patch)
-        position_ids = (self.std_prefix_len + slots.to(features.device))[None].expand(bsize, -1)
+        position_ids = self.temporal_positions(torch.arange(index * n_patch, (index + 1) * n_patch), bsize,
+                                               features.device)  # (B, N): this frame's slots in the block
         _, past_key_values = self._prefix_pass(tokens, groups, pads, groups, pads, position_ids)
         return HistoryKV(index, tuple(tuple(layer) for layer in past_key_values))
 
