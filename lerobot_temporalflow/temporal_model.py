@@ -128,9 +128,7 @@ class TemporalFlowPytorch(PI05Pytorch):
         Returns embs (B, P, D), pad_masks (B, P) bool, groups (P,) long TokenGroup ids.
         """
         embs, pad_masks, _ = self.embed_prefix(images, img_masks, tokens, masks)  # pi05's P_std, untouched
-        self._check_std_len(embs.shape[1])
-        n_images = sum(self._num_image_tokens(img) for img in images)
-        groups = [TokenGroup.IMAGE] * n_images + [TokenGroup.LANGUAGE] * (embs.shape[1] - n_images)
+        groups = self.std_groups(images, embs.shape[1])
         if self.temporal is not None:
             if history is None:
                 raise ValueError(f"history_mode={self.config.history_mode!r} needs history-frame features")
@@ -156,6 +154,13 @@ class TemporalFlowPytorch(PI05Pytorch):
         patch = self.paligemma_with_expert.paligemma.config.vision_config.patch_size
         height, width = self.config.image_resolution
         return (height // patch) * (width // patch)
+
+    def std_groups(self, images, std_len: int) -> list[TokenGroup]:
+        """P_std's groups in pi05's order (embed_prefix: every camera's image tokens, then the language tokens), after
+        checking its padded length (the temporal positions start after it)."""
+        self._check_std_len(std_len)
+        n_images = sum(self._num_image_tokens(img) for img in images)
+        return [TokenGroup.IMAGE] * n_images + [TokenGroup.LANGUAGE] * (std_len - n_images)
 
     def temporal_groups(self) -> list[TokenGroup]:
         """The appended block in prefix order: each history frame's N patches, then the queries (eq. prefix)."""
@@ -378,10 +383,8 @@ class TemporalFlowPytorch(PI05Pytorch):
             )
         history_kv = sorted(history_kv, key=lambda kv: kv.index)
         std_embs, std_pads, _ = self.embed_prefix(images, img_masks, tokens, masks)
-        self._check_std_len(std_embs.shape[1])
+        std_groups = self.std_groups(images, std_embs.shape[1])
         bsize = std_embs.shape[0]
-        n_images = sum(self._num_image_tokens(img) for img in images)
-        std_groups = [TokenGroup.IMAGE] * n_images + [TokenGroup.LANGUAGE] * (std_embs.shape[1] - n_images)
         temporal = self.temporal_groups()
         n_hist_tokens = len(history_kv) * self.history_tokens_per_frame
         query_groups = temporal[n_hist_tokens:]
