@@ -9,6 +9,7 @@ drifting machine load falls on both alike. Measured per chunk:
 
   round trip   ``RemoteClient.infer`` on the robot side: encode, send (two 60x80 history frames + the current
                images, raw), the server's predict, reply, decode
+  worker       the server's own time on the chunk (LeRobot's ``server_durations["worker"]``)
   local        ``PolicyRunner.predict`` in this process on the same observations (what the server computes)
 
 Each round runs a TCP episode, a TLS episode and the local predicts, so the three see the same load. Then the
@@ -40,17 +41,19 @@ def median_ms(xs) -> float:
     return 1000 * statistics.median(xs)
 
 
-def episode(endpoint: str, tls, frames, warmup: int) -> list[float]:
-    """One episode through the engine; the round trip of every chunk after the first `warmup`."""
+def episode(endpoint: str, tls, frames, warmup: int) -> tuple[list[float], list[float]]:
+    """One episode through the engine; the round trip of every chunk after the first `warmup`, and the server's own
+    time on it (LeRobot's server_durations: the policy worker)."""
     from tests.inference.test_remote_tls import engine_for, run_episode
 
     engine = engine_for(endpoint, tls)
-    times, infer = [], engine.client.infer
+    times, server, infer = [], [], engine.client.infer
 
     def timed(request, **kwargs):
         t0 = time.perf_counter()
         out = infer(request, **kwargs)
         times.append(time.perf_counter() - t0)
+        server.append(out.server_durations.get("worker", float("nan")))
         return out
 
     engine.client.infer = timed
@@ -60,7 +63,7 @@ def episode(endpoint: str, tls, frames, warmup: int) -> list[float]:
         engine.stop()
     if engine.failed:
         raise RuntimeError(engine.failure_traceback)
-    return times[warmup:]
+    return times[warmup:], server[warmup:]
 
 
 def restart_timings(argv, log: Path, endpoint: str, frames) -> dict[str, float]:
@@ -136,10 +139,12 @@ def main(argv=None) -> None:
         tcp.wait_ready()
         tls.wait_ready()
         first_start = time.monotonic() - t0
-        rtt, local = {"tcp": [], "tls": []}, []
+        rtt, worker, local = {"tcp": [], "tls": []}, {"tcp": [], "tls": []}, []
         for k in range(a.episodes):  # interleaved: a drifting load falls on all three alike
-            rtt["tcp"] += episode(tcp.endpoint, None, frames, a.warmup)
-            rtt["tls"] += episode(tls.endpoint, robot_tls(lab), frames, a.warmup)
+            for name, srv, tls_files in (("tcp", tcp, None), ("tls", tls, robot_tls(lab))):
+                times, server = episode(srv.endpoint, tls_files, frames, a.warmup)
+                rtt[name] += times
+                worker[name] += server
             local += local_predicts(k)
             print(f"round {k + 1}/{a.episodes}: tcp {median_ms(rtt['tcp']):.1f} ms, tls {median_ms(rtt['tls']):.1f} "
                   f"ms, local {median_ms(local):.1f} ms (running medians)", flush=True)
@@ -159,6 +164,9 @@ def main(argv=None) -> None:
     print(f"| tls/127.0.0.1 (mutual) round trip | {m['tls']:.1f} | {m['tls'] / m['local']:.2f} | "
           f"{m['tls'] / m['tcp']:.2f} |")
     print(f"\nTLS / TCP round trip: {m['tls'] / m['tcp']:.3f}   (TLS - TCP: {m['tls'] - m['tcp']:+.1f} ms per chunk)")
+    w = {k: median_ms(v) for k, v in worker.items()}
+    print(f"the server's own time per chunk (policy worker): tcp {w['tcp']:.1f} ms, tls {w['tls']:.1f} ms; transport "
+          f"(round trip - worker): tcp {m['tcp'] - w['tcp']:.1f} ms, tls {m['tls'] - w['tls']:.1f} ms")
     print(f"server restart (tcp): ready {restart['ready']:.1f} s, admitted {restart['admitted']:.1f} s, first chunk "
           f"{restart['first chunk']:.1f} s after the start (both servers' first start, side by side: "
           f"{first_start:.1f} s to ready)")
