@@ -30,7 +30,7 @@ from lerobot.configs import parser
 from lerobot.remote_inference import ServerConfig
 
 from .history_wire import history_feature_specs
-from .tls import TLSConfig, TLSSetupError, check_endpoints, file_tls, write_zenoh_config
+from .tls import TLSConfig, check_endpoints, file_tls, tls_setup_cause, write_zenoh_config
 
 logger = logging.getLogger(__name__)
 
@@ -137,10 +137,8 @@ def main() -> None:
     register_third_party_plugins()
     try:
         cast(Callable[[], None], serve)()
-    except Exception as e:  # a TLS file or the exposure rule (draccus wraps __post_init__'s): one line, no socket
-        cause = e
-        while cause is not None and not isinstance(cause, TLSSetupError):
-            cause = cause.__cause__
+    except Exception as e:  # a TLS file or the exposure rule: one line, before any socket opens
+        cause = tls_setup_cause(e)
         if cause is None:
             raise
         sys.exit(f"lerobot-temporalflow-serve: error: {cause}")

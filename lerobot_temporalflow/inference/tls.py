@@ -36,6 +36,14 @@ class TLSSetupError(ValueError):
     """A TLS file or setting that cannot work; the message names the flag and the file."""
 
 
+def tls_setup_cause(error: BaseException) -> TLSSetupError | None:
+    """The TLSSetupError behind `error` (draccus wraps a config __post_init__'s error in its ParsingError), if any."""
+    cause = error
+    while cause is not None and not isinstance(cause, TLSSetupError):
+        cause = cause.__cause__
+    return cause
+
+
 @dataclass
 class TLSConfig:
     """Mutual TLS over Zenoh's ``tls/`` links. All paths are PEM files.

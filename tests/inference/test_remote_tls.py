@@ -38,6 +38,7 @@ from tests.inference.test_remote import (
     free_port,
     history_of,
     local_runner,
+    record_requests,
     reference_chunk,
     remote_rollout_args,
     robot_features,
@@ -129,15 +130,13 @@ def _refusal(checkpoint, *extra) -> str:
     import draccus
 
     from lerobot_temporalflow.inference.remote_server import TemporalFlowServerConfig, secure_transport
-    from lerobot_temporalflow.inference.tls import TLSSetupError
+    from lerobot_temporalflow.inference.tls import tls_setup_cause
 
     args = [a for a in server_args(checkpoint, 1) if not a.startswith("--zenoh")]
     try:
         secure_transport(draccus.parse(TemporalFlowServerConfig, args=[*args, *extra]))
     except Exception as e:  # noqa: BLE001 - draccus wraps __post_init__'s error
-        cause = e
-        while cause is not None and not isinstance(cause, TLSSetupError):
-            cause = cause.__cause__
+        cause = tls_setup_cause(e)
         assert cause is not None, repr(e)
         return str(cause)
     raise AssertionError(f"{extra} was accepted")
@@ -293,16 +292,7 @@ def run_episode(engine, frames, *, on_tick=None, until_failed=False, max_s=None)
     was dispatched. until_failed: keep ticking (the last frame repeated) until the engine latches a fault, popping
     an action at every allowed tick as lerobot-rollout does (so the buffer can run dry); otherwise only while more
     than one is buffered (test_remote.stream: the robot never starves on a loaded machine)."""
-    records, dispatched = [], []
-    infer = engine.client.infer
-
-    def recording_infer(request, **kwargs):
-        chunk = infer(request, **kwargs)
-        records.append((engine.tick_of(request.observation.observation_id), dict(request.observation.features),
-                        chunk.canonical_actions.clone()))
-        return chunk
-
-    engine.client.infer = recording_infer
+    records, dispatched = record_requests(engine), []
     engine.start()
     engine.resume()
     t, started = 0, time.monotonic()
