@@ -112,8 +112,8 @@ def components(policy, batch, reps: int, device: str) -> dict[str, float]:
     t_frame = timed(lambda: model.embed_history_frame(frame), reps, device)
     t_vision = timed(lambda: [model.paligemma_with_expert.embed_image(img) for img in images], reps, device)
     t_prefix = timed(lambda: model.encode_prefix(images, img_masks, tokens, masks, history), reps, device)
-    prepared = [model.prepare_history_frame(feats, h) for h in range(len(cfg.history_frame_offsets))]
-    t_pass = timed(lambda: model.prepare_history_frame(feats, 0), reps, device)
+    prepared = [model.prepare_history_frame(feats, rho) for rho in cfg.history_frame_offsets]
+    t_pass = timed(lambda: model.prepare_history_frame(feats, cfg.history_frame_offsets[0]), reps, device)
     t_cached = timed(lambda: model.encode_prefix_cached(images, img_masks, tokens, masks, prepared), reps, device)
     t_std = timed(lambda: pi05_prefix_pass(model, images, img_masks, tokens, masks), reps, device)
     noise = model.sample_noise((1, cfg.chunk_size, cfg.max_action_dim), tokens.device)

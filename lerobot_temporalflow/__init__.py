@@ -4,6 +4,22 @@ The top-level names (``TemporalFlowConfig``, ``TemporalFlowPolicy``, ``make_temp
 load on first use and register the plugin with LeRobot (``plugin.register``: policy, env and inference types,
 dataset hooks). Importing a submodule alone (``lerobot_temporalflow.data.label_cli``) does not import LeRobot's
 policies: the labelling tools start in a few seconds.
+
+Where each concept of the paper lives (one module each):
+
+    temporal flow labels (§III-B)        flow/labels.py (eqs. projection, normalizedflow, patchflow), drawn by
+                                         flow/render.py from flow/robot.py (FK + meshes) and flow/camera.py;
+                                         labelling a dataset: data/labelling.py, its files: data/label_store.py
+    history frames V15, V8 by rho        temporal/history_frames.py
+    frame-identity, invalid, q8/q15      temporal/temporal_tokens.py (eq. prefix)
+    the directed attention mask          temporal/attention_layout.py (eq. querymask, jointattn); evaluated
+                                         block by block in temporal/block_attention.py
+    FiLM flow decoders, masked Huber     temporal/flow_decoder.py (eqs. filmdecoder, flowloss)
+    pi0.5 with the temporal pathway      temporal_model.py (prefix, positions, training pass, inference passes)
+    L = L_action + lambda L_temp         modeling_temporalflow.py (TemporalFlowPolicy.forward, eq. objective)
+    the async history cache (§III-D)     inference/history_cache.py; across processes: inference/history_wire.py
+    history ablations (Table III)        configuration_temporalflow.py (history_mode)
+    does the history matter (§IV)        diagnostics.py
 """
 
 from .plugin import register

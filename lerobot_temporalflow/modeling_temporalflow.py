@@ -23,7 +23,7 @@ from .configuration_temporalflow import TemporalFlowConfig
 from .constants import FLOW_GRID, flow_key, flow_mask_key
 from .flow.policy_plane import ImageTransform, transform_image
 from .inference.history_cache import HistoryCache
-from .inference.history_wire import history_feature_names, history_frame_key, history_pad_key
+from .inference.history_wire import as_time_axis, history_feature_names
 from .temporal import group_names, masked_flow_loss
 from .temporal_model import History, HistoryKV, TemporalFlowPytorch
 
@@ -120,8 +120,9 @@ class TemporalFlowPolicy(PI05Policy):
         """Current-frame batch for P_std (pi05's path, untouched) and the (B, H, C, H', W') history frames + is_pad,
         or None when the batch brings no history (select_action: the history cache supplies the frames).
 
-        A batch brings its history either as a time axis on the history camera (training: LeRobotDataset at the
-        config's delta indices) or as the wire features of a remote request (inference/history_wire.py)."""
+        One history format: the history camera as a time axis with ``<camera>_is_pad``, as LeRobotDataset writes it
+        at the config's delta indices. A remote request's history features are converted to it at the edge
+        (predict_action_chunk, history_wire.as_time_axis)."""
         cam = self.history_camera
         if cam is None:
             return batch, None
@@ -129,15 +130,6 @@ class TemporalFlowPolicy(PI05Policy):
             raise KeyError(f"history camera {cam!r} missing from the batch (keys: {sorted(batch)})")
         frames = batch[cam]
         n_hist = len(self.config.history_frame_offsets)
-        wire = history_feature_names(cam, self.config.history_frame_offsets)
-        if frames.dim() == 4 and any(key in batch for key in wire):
-            missing = [key for key in wire if key not in batch]
-            if missing:
-                raise KeyError(f"history features {missing} missing from the batch (a remote request carries {wire})")
-            history = torch.stack([batch[history_frame_key(cam, rho)] for rho in self.config.history_frame_offsets],
-                                  dim=1)  # H x (B, C, H', W') -> (B, H, C, H', W')
-            is_pad = batch[history_pad_key(cam)].bool().reshape(frames.shape[0], n_hist)
-            return {k: v for k, v in batch.items() if k not in wire}, (history, is_pad)
         if frames.dim() == 4:
             return batch, None
         if frames.dim() != 5 or frames.shape[1] != n_hist + 1:
@@ -175,9 +167,7 @@ class TemporalFlowPolicy(PI05Policy):
 
     def _batch_brings_history(self, batch: dict[str, Tensor]) -> bool:
         cam = self.history_camera
-        if cam is None or cam not in batch:
-            return False
-        return batch[cam].dim() == 5 or history_pad_key(cam) in batch
+        return cam is not None and cam in batch and batch[cam].dim() == 5
 
     def _encode_history(self, frames: Tensor, is_pad: Tensor) -> History:
         device = next(self.parameters()).device
@@ -318,8 +308,8 @@ class TemporalFlowPolicy(PI05Policy):
         device = history.features.device
         target = target.to(device, torch.float32).reshape(-1, FLOW_GRID * FLOW_GRID, 2)  # (B,16,16,2)->(B,256,2)
         mask = mask.to(device, torch.float32).reshape(-1, FLOW_GRID * FLOW_GRID)  # (B,16,16)->(B,256)
-        frame = self.config.history_frame_offsets.index(rho)
-        return target, mask * (~history.is_pad[:, frame])[:, None].float()
+        slot = self.model.temporal.frames[rho].slot  # History is in prefix order
+        return target, mask * (~history.is_pad[:, slot])[:, None].float()
 
     # Introspection -------------------------------------------------------------------------------------------
     @torch.no_grad()
@@ -397,6 +387,8 @@ class TemporalFlowPolicy(PI05Policy):
         history (a time axis on the history camera, or a remote request's history features) leaves the cache
         alone; a single frame is recorded in the history cache first, as one control tick."""
         self.eval()
+        if self.history_camera is not None:  # the edge where remote requests arrive (lerobot-policy-server)
+            batch = as_time_axis(batch, self.history_camera, self.config.history_frame_offsets)
         if self.config.uses_memory:
             if not self._brings_memory(batch):  # as PI05Policy.predict_action_chunk: one tick into the MEM queue
                 batch = self._stack_inference_memory(batch)

@@ -22,19 +22,10 @@ from torch import Tensor, nn
 
 from .backbone import sized_pi05
 from .temporal import FlowDecoder, TemporalTokens, TokenGroup, build_attention_mask, build_cross_mask
-from .temporal.attention_layout import rule_matrix
-from .temporal.block_attention import (
-    KERNEL_NAME,
-    BlockPlan,
-    block_sparse_attention,
-    joint_attention,
-    key_padding_mask,
-    plan_blocks,
-)
+from .temporal.attention_layout import TokenLayout, rule_matrix
+from .temporal.block_attention import KERNEL_NAME, BlockPlan, joint_attention, key_padding_mask, plan_blocks
 from .temporal.block_attention import install as install_block_attention
-
-HISTORY_GROUP = {0: TokenGroup.HISTORY_15, 1: TokenGroup.HISTORY_8}  # index in history_offsets -> group
-QUERY_GROUP = {0: TokenGroup.QUERY_15, 1: TokenGroup.QUERY_8}
+from .temporal.history_frames import HistoryFrames
 
 
 @dataclass
@@ -54,20 +45,15 @@ class HistoryKV:
     """One history frame's keys and values at every VLM layer, computed in its role by the background pass.
 
     A history frame's tokens read only that frame (attention_layout), and its positions are fixed
-    (``TemporalFlowPytorch.position_ids``), so at every layer its K/V depend on the frame, its role (``index`` in
-    ``history_frame_offsets``) and the weights alone, never on the current observation: they can be computed ticks
-    before the replan that reads them.
+    (``TemporalFlowPytorch.position_ids``), so at every layer its K/V depend on the frame, its role (its offset
+    ``rho``) and the weights alone, never on the current observation: they can be computed ticks before the replan
+    that reads them.
     layers: one (keys, values, sliding_window) per VLM layer as a DynamicCache iterates them; keys/values
     (B, H_kv, N, D_head) with RoPE applied.
     """
 
-    index: int
+    rho: int
     layers: tuple[tuple[Tensor, Tensor, Any], ...]
-
-
-def _is_std(groups: Tensor) -> Tensor:
-    """P_std positions (V0 of every camera and L): pi05's own prefix."""
-    return (groups == int(TokenGroup.IMAGE)) | (groups == int(TokenGroup.LANGUAGE))
 
 
 class TemporalPathway(nn.Module):
@@ -75,22 +61,17 @@ class TemporalPathway(nn.Module):
 
     def __init__(self, config, width: int):
         super().__init__()
-        offsets = config.history_offsets
-        self.history_index = [offsets.index(o) for o in config.history_frame_offsets]
-        self.query_index = [offsets.index(o) for o in config.query_offsets]
-        self.tokens = TemporalTokens(width, len(self.history_index), len(self.query_index))
+        self.frames = HistoryFrames.from_config(config)
+        self.tokens = TemporalTokens(width, len(self.frames), len(self.frames.query_rhos))
         # "flow_8" / "flow_15": separate decoders, no shared parameters (eq. filmdecoder).
         self.decoders = nn.ModuleDict(
-            {f"flow_{rho}": FlowDecoder(width, config.flow_decoder_hidden) for rho in config.query_offsets}
+            {f"flow_{rho}": FlowDecoder(width, config.flow_decoder_hidden) for rho in self.frames.query_rhos}
         )
         if not config.trains_flow:
             # lambda = 0 ("2Q w/o flow"): no loss reads the decoders, so training neither runs them nor holds their
             # parameters as trainable (under DDP they would be unused parameters). They stay in the checkpoint, and
             # the diagnostic still decodes with them (TemporalFlowPytorch.forward(decode_flow=True)).
             self.decoders.requires_grad_(False)
-
-    def groups(self) -> list[TokenGroup]:
-        return [HISTORY_GROUP[i] for i in self.history_index] + [QUERY_GROUP[i] for i in self.query_index]
 
 
 class TemporalFlowPytorch(PI05Pytorch):
@@ -111,6 +92,7 @@ class TemporalFlowPytorch(PI05Pytorch):
         vlm_width = self.paligemma_with_expert.paligemma.config.text_config.hidden_size
         # Lives inside self.model so LeRobot's "model." key prefixing keeps it (notes: strict-load trap).
         self.temporal = TemporalPathway(config, vlm_width) if config.uses_history else None
+        self._layouts: dict[tuple, TokenLayout] = {}  # host layouts by shape (see prefix_layout)
 
     # Prefix --------------------------------------------------------------------------------------------------
     def embed_history_frame(self, frame: Tensor) -> Tensor:
@@ -125,10 +107,10 @@ class TemporalFlowPytorch(PI05Pytorch):
     def embed_temporal_prefix(self, images, img_masks, tokens, masks, history: History | None):
         """P^0 = [P_std(V0, L, s); V15; V8; q8; q15] (eq. prefix).
 
-        Returns embs (B, P, D), pad_masks (B, P) bool, groups (P,) long TokenGroup ids.
+        Returns embs (B, P, D), pad_masks (B, P) bool, and the prefix's TokenLayout (host).
         """
         embs, pad_masks, _ = self.embed_prefix(images, img_masks, tokens, masks)  # pi05's P_std, untouched
-        groups = self.std_groups(images, embs.shape[1])
+        layout = self.prefix_layout(images, embs.shape[1])
         if self.temporal is not None:
             if history is None:
                 raise ValueError(f"history_mode={self.config.history_mode!r} needs history-frame features")
@@ -145,9 +127,8 @@ class TemporalFlowPytorch(PI05Pytorch):
                 queries = self.temporal.tokens.query_tokens(bsize, embs.dtype)  # (B, Q, D)
                 parts.append(queries)
                 pads.append(pad_masks.new_ones(bsize, queries.shape[1]))
-            groups += self.temporal_groups()
             embs, pad_masks = torch.cat(parts, dim=1), torch.cat(pads, dim=1)
-        return embs, pad_masks, torch.tensor([int(g) for g in groups], device=pad_masks.device)
+        return embs, pad_masks, layout
 
     @property
     def history_tokens_per_frame(self) -> int:
@@ -155,20 +136,32 @@ class TemporalFlowPytorch(PI05Pytorch):
         height, width = self.config.image_resolution
         return (height // patch) * (width // patch)
 
-    def std_groups(self, images, std_len: int) -> list[TokenGroup]:
+    def std_layout(self, images, std_len: int) -> TokenLayout:
         """P_std's groups in pi05's order (embed_prefix: every camera's image tokens, then the language tokens), after
         checking its padded length (the temporal positions start after it)."""
         self._check_std_len(std_len)
         n_images = sum(self._num_image_tokens(img) for img in images)
-        return [TokenGroup.IMAGE] * n_images + [TokenGroup.LANGUAGE] * (std_len - n_images)
+        return self._layout(("std", n_images, std_len), lambda: TokenLayout.of(
+            [TokenGroup.IMAGE] * n_images + [TokenGroup.LANGUAGE] * (std_len - n_images)))
 
-    def temporal_groups(self) -> list[TokenGroup]:
+    def temporal_layout(self) -> TokenLayout:
         """The appended block in prefix order: each history frame's N patches, then the queries (eq. prefix)."""
         if self.temporal is None:
-            return []
-        n_hist = len(self.temporal.history_index)
-        hist, queries = self.temporal.groups()[:n_hist], self.temporal.groups()[n_hist:]
-        return [g for g in hist for _ in range(self.history_tokens_per_frame)] + queries
+            return TokenLayout(())
+        return self._layout(("temporal",), lambda: TokenLayout(
+            self.temporal.frames.block_groups(self.history_tokens_per_frame)))
+
+    def prefix_layout(self, images, std_len: int) -> TokenLayout:
+        """[P_std; appended block] of the full prefix pass."""
+        std = self.std_layout(images, std_len)
+        return self._layout(("prefix", std.groups.count(int(TokenGroup.IMAGE)), std_len),
+                            lambda: std + self.temporal_layout())
+
+    def _layout(self, key: tuple, make) -> TokenLayout:
+        # A layout depends on shapes only: one object per shape, so its device tensors and block plans are made once.
+        if key not in self._layouts:
+            self._layouts[key] = make()
+        return self._layouts[key]
 
     @property
     def std_prefix_len(self) -> int:
@@ -186,7 +179,7 @@ class TemporalFlowPytorch(PI05Pytorch):
                 "(pi05's tokenizer step does: padding='max_length')"
             )
 
-    def position_ids(self, std_pad_masks: Tensor, temporal_slots: Tensor, suffix_len: int = 0) -> Tensor:
+    def position_ids(self, std_pad_masks: Tensor, temporal_slots: range, suffix_len: int = 0) -> Tensor:
         """RoPE positions (B, P_std + len(temporal_slots) + suffix_len) of [P_std; chosen temporal tokens; actions].
 
         P_std keeps pi05's positions (cumsum of its real tokens - 1) and so do the actions (right after P_std's
@@ -194,7 +187,7 @@ class TemporalFlowPytorch(PI05Pytorch):
         was trained with. The token in slot k of the appended block [V15; V8; q8; q15] sits at
         ``std_prefix_len + k``: independent of the prompt, the state tokens and the cameras present, which is what
         lets the background pass compute a history frame's K/V before the replan's observation exists.
-        std_pad_masks (B, P_std) bool; temporal_slots (K,) long, indices into temporal_groups().
+        std_pad_masks (B, P_std) bool; temporal_slots: indices into temporal_layout(), a contiguous range.
         """
         bsize = std_pad_masks.shape[0]
         std = torch.cumsum(std_pad_masks, dim=1) - 1  # (B, P_std), pi05's
@@ -202,29 +195,32 @@ class TemporalFlowPytorch(PI05Pytorch):
         actions = std_pad_masks.sum(dim=1, keepdim=True) + torch.arange(suffix_len, device=std.device)[None]
         return torch.cat([std, temporal, actions], dim=1)
 
-    def temporal_positions(self, temporal_slots: Tensor, bsize: int, device) -> Tensor:
+    def temporal_positions(self, temporal_slots: range, bsize: int, device) -> Tensor:
         """(B, K) RoPE positions of the appended block's slots: slot k at ``std_prefix_len + k`` (the one place the
         rule is written; position_ids and the background pass both use it)."""
-        return (self.std_prefix_len + temporal_slots.to(device))[None].expand(bsize, -1)
+        start = self.std_prefix_len + temporal_slots.start
+        return torch.arange(start, start + len(temporal_slots), device=device)[None].expand(bsize, -1)
 
     def _num_image_tokens(self, image: Tensor) -> int:
         patch = self.paligemma_with_expert.paligemma.config.vision_config.patch_size
         return (image.shape[-1] // patch) * (image.shape[-2] // patch)
 
-    @staticmethod
-    def sequence_groups(prefix_pad_masks: Tensor, prefix_groups: Tensor, suffix_len: int) -> tuple[Tensor, Tensor]:
-        """Groups (T,) and pad masks (B, T) of prefix + action suffix."""
+    def sequence_groups(self, prefix_pad_masks: Tensor, prefix_layout: TokenLayout,
+                        suffix_len: int) -> tuple[TokenLayout, Tensor]:
+        """Layout and pad masks (B, T) of prefix + action suffix."""
         bsize = prefix_pad_masks.shape[0]
-        groups = torch.cat([prefix_groups, prefix_groups.new_full((suffix_len,), int(TokenGroup.ACTION))])
+        layout = self._layout(("sequence", prefix_layout.groups, suffix_len),
+                              lambda: prefix_layout + TokenLayout.of([TokenGroup.ACTION] * suffix_len))
         pad = torch.cat([prefix_pad_masks, prefix_pad_masks.new_ones(bsize, suffix_len)], dim=1)
-        return groups, pad
+        return layout, pad
 
-    def sequence_layout(self, prefix_pad_masks: Tensor, prefix_groups: Tensor, suffix_len: int):
-        """Groups (T,), pad masks (B, T) and the (B, T, T) may-attend matrix of prefix + action suffix."""
-        groups, pad = self.sequence_groups(prefix_pad_masks, prefix_groups, suffix_len)
-        return groups, pad, build_attention_mask(groups, pad, self.config.history_mode)
+    def sequence_layout(self, prefix_pad_masks: Tensor, prefix_layout: TokenLayout, suffix_len: int):
+        """Layout, pad masks (B, T) and the (B, T, T) may-attend matrix of prefix + action suffix."""
+        layout, pad = self.sequence_groups(prefix_pad_masks, prefix_layout, suffix_len)
+        return layout, pad, build_attention_mask(layout, pad, self.config.history_mode)
 
-    def attention_mask_4d(self, plan: BlockPlan | None, row_groups, row_pads, col_groups, col_pads) -> Tensor:
+    def attention_mask_4d(self, plan: BlockPlan | None, row_groups: TokenLayout, row_pads: Tensor,
+                          col_groups: TokenLayout, col_pads: Tensor) -> Tensor:
         """The additive mask the VLM/expert attention receives for these rows over these columns.
 
         With a plan its blocks apply the layout's group rules and only the key padding is left: (B, 1, 1, Tk)
@@ -258,26 +254,22 @@ class TemporalFlowPytorch(PI05Pytorch):
 
         suffix_len = suffix_embs.shape[1]
         groups, pad_masks = self.sequence_groups(prefix_pad_masks, prefix_groups, suffix_len)
-        n_std = int(_is_std(prefix_groups).sum())
-        n_temporal = prefix_groups.shape[0] - n_std
-        position_ids = self.position_ids(prefix_pad_masks[:, :n_std], torch.arange(n_temporal), suffix_len)
-        plan = self.attention_plan(groups, groups)
+        n_std = prefix_groups.std_len  # P_std first, then the appended block
+        position_ids = self.position_ids(prefix_pad_masks[:, :n_std], range(len(prefix_groups) - n_std), suffix_len)
+        plan = self.attention_plan(groups, groups, prefix_pad_masks.device)
         mask_4d = self.attention_mask_4d(plan, groups, pad_masks, groups, pad_masks)
 
         def forward_func(prefix_embs, suffix_embs, mask_4d, position_ids, adarms_cond):
-            # The plan is set inside the checkpointed function so a gradient-checkpointing recompute uses it too.
-            with block_sparse_attention(plan):
-                (prefix_out, suffix_out), _ = self.paligemma_with_expert.forward(
-                    attention_mask=mask_4d,
-                    position_ids=position_ids,
-                    past_key_values=None,
-                    inputs_embeds=[prefix_embs, suffix_embs],
-                    use_cache=False,
-                    adarms_cond=[None, adarms_cond],
-                    # bound, not read from the context: pi05's per-layer gradient checkpointing recomputes
-                    # the layers in backward, after the context has exited
-                    attention_fn=functools.partial(joint_attention, plan=plan),
-                )
+            (prefix_out, suffix_out), _ = self.paligemma_with_expert.forward(
+                attention_mask=mask_4d,
+                position_ids=position_ids,
+                past_key_values=None,
+                inputs_embeds=[prefix_embs, suffix_embs],
+                use_cache=False,
+                adarms_cond=[None, adarms_cond],
+                # bound to the plan: pi05's per-layer gradient checkpointing recomputes the layers in backward
+                attention_fn=functools.partial(joint_attention, plan=plan),
+            )
             return prefix_out, suffix_out
 
         prefix_out, suffix_out = self._apply_checkpoint(
@@ -288,24 +280,24 @@ class TemporalFlowPytorch(PI05Pytorch):
         decode = self.config.trains_flow if decode_flow is None else decode_flow
         return F.mse_loss(u_t, v_t, reduction="none"), self.decode_flow(prefix_out, prefix_groups) if decode else {}
 
-    def decode_flow(self, prefix_out: Tensor, prefix_groups: Tensor) -> dict[int, Tensor]:
+    def decode_flow(self, prefix_out: Tensor, prefix_groups: TokenLayout) -> dict[int, Tensor]:
         """D_rho(V_rho, z_rho) on the final prefix states (eq. filmdecoder); training only."""
         if self.temporal is None:
             return {}
         preds = {}
-        for rho, qi in zip(self.config.query_offsets, self.temporal.query_index, strict=True):
-            patch_pos = (prefix_groups == int(HISTORY_GROUP[qi])).nonzero().squeeze(-1)
-            query_pos = (prefix_groups == int(QUERY_GROUP[qi])).nonzero().squeeze(-1)
-            patches = prefix_out[:, patch_pos].float()  # (B, N, D) final V_rho states
-            query = prefix_out[:, query_pos[0]].float()  # (B, D) z_rho
+        for rho in self.temporal.frames.query_rhos:
+            frame = self.temporal.frames[rho]
+            patch_pos = prefix_groups.positions(frame.patch_group)  # host indices: a contiguous run of N
+            patches = prefix_out[:, patch_pos[0] : patch_pos[-1] + 1].float()  # (B, N, D) final V_rho states
+            query = prefix_out[:, prefix_groups.positions(frame.query_group)[0]].float()  # (B, D) z_rho
             preds[rho] = self.temporal.decoders[f"flow_{rho}"](patches, query)
         return preds
 
-    def attention_plan(self, row_groups: Tensor, col_groups: Tensor) -> BlockPlan | None:
+    def attention_plan(self, row_groups: TokenLayout, col_groups: TokenLayout, device) -> BlockPlan | None:
         """The blocks of the layout the joint attention evaluates (temporal/block_attention.py); None: dense."""
         if self.config.attention_kernel == "dense":
             return None
-        return plan_blocks(row_groups, col_groups, self.config.history_mode)
+        return plan_blocks(row_groups, col_groups, self.config.history_mode, device)
 
     def _backbone_dtype(self) -> torch.dtype:
         return self.paligemma_with_expert.paligemma.model.language_model.layers[0].self_attn.q_proj.weight.dtype
@@ -313,19 +305,24 @@ class TemporalFlowPytorch(PI05Pytorch):
     # Inference -----------------------------------------------------------------------------------------------
     def _prefix_pass(self, embs, row_groups, row_pads, col_groups, col_pads, position_ids, past_key_values=None):
         """The VLM over prefix rows (pi05's prefix/KV pass, modeling_pi05.py ``sample_actions``), optionally on top
-        of cached columns. Returns (prefix_out (B, rows, D), past_key_values over all columns)."""
-        plan = self.attention_plan(row_groups, col_groups)
+        of cached columns. Returns (prefix_out (B, rows, D), past_key_values over all columns).
+
+        The language model is called as PaliGemmaWithExpertModel.forward calls it for a prefix-only pass, one level
+        down so that the plan can go with it: its ``block_plan`` keyword reaches our kernel (dispatch_attention)."""
+        plan = self.attention_plan(row_groups, col_groups, embs.device)
+        language_model = self.paligemma_with_expert.paligemma.model.language_model
         # pi05 sets "eager" here (modeling_pi05.py sample_actions); the plan-aware kernel is eager without a plan.
-        self.paligemma_with_expert.paligemma.model.language_model.config._attn_implementation = KERNEL_NAME  # noqa: SLF001
-        with block_sparse_attention(plan):
-            (prefix_out, _), past_key_values = self.paligemma_with_expert.forward(
-                attention_mask=self.attention_mask_4d(plan, row_groups, row_pads, col_groups, col_pads),
-                position_ids=position_ids,
-                past_key_values=past_key_values,
-                inputs_embeds=[embs, None],
-                use_cache=True,
-            )
-        return prefix_out, past_key_values
+        language_model.config._attn_implementation = KERNEL_NAME  # noqa: SLF001
+        out = language_model.forward(
+            inputs_embeds=embs,
+            attention_mask=self.attention_mask_4d(plan, row_groups, row_pads, col_groups, col_pads),
+            position_ids=position_ids,
+            past_key_values=past_key_values,
+            use_cache=True,
+            adarms_cond=None,
+            block_plan=plan,
+        )
+        return out.last_hidden_state, out.past_key_values
 
     def encode_prefix(self, images, img_masks, tokens, masks, history: History | None = None):
         """The full prefix/KV pass (see openpi `sample_actions`): (prefix_out, past_key_values, pad_masks, groups).
@@ -334,16 +331,16 @@ class TemporalFlowPytorch(PI05Pytorch):
         prefix_embs, prefix_pad_masks, prefix_groups = self.embed_temporal_prefix(
             images, img_masks, tokens, masks, history
         )
-        n_std = int(_is_std(prefix_groups).sum())
-        position_ids = self.position_ids(prefix_pad_masks[:, :n_std], torch.arange(prefix_groups.shape[0] - n_std))
+        n_std = prefix_groups.std_len  # P_std first, then the appended block
+        position_ids = self.position_ids(prefix_pad_masks[:, :n_std], range(len(prefix_groups) - n_std))
         prefix_out, past_key_values = self._prefix_pass(
             prefix_embs, prefix_groups, prefix_pad_masks, prefix_groups, prefix_pad_masks, position_ids
         )
         return prefix_out, past_key_values, prefix_pad_masks, prefix_groups
 
     @torch.no_grad()
-    def prepare_history_frame(self, features: Tensor, index: int) -> HistoryKV:
-        """The background pass: history frame ``index`` (prefix order) through every VLM layer in its role.
+    def prepare_history_frame(self, features: Tensor, rho: int) -> HistoryKV:
+        """The background pass: the history frame at offset ``rho`` through every VLM layer in its role.
 
         features (B, N, D) from ``embed_history_frame``. Only valid frames go this way (an episode start's padded
         history takes the full pass), so the invalid embedding is not added. Its rows read only its own columns,
@@ -351,23 +348,22 @@ class TemporalFlowPytorch(PI05Pytorch):
         """
         if self.temporal is None:
             raise ValueError(f"history_mode={self.config.history_mode!r} has no history frames to prepare")
-        if not 0 <= index < len(self.temporal.history_index):
-            raise ValueError(
-                f"history frame index {index} out of range for offsets {self.config.history_frame_offsets}"
-            )
+        try:
+            frame = self.temporal.frames[rho]
+        except KeyError as err:
+            raise ValueError(str(err.args[0])) from None
         bsize, n_patch = features.shape[:2]
         # In the features' dtype, as embed_temporal_prefix adds them (TemporalTokens.history_tokens): pi05's prefix
         # embeddings keep SigLIP's output dtype, so casting here first (bf16) would round differently.
         tokens = self.temporal.tokens.frame_tokens(
-            features, index, torch.zeros(bsize, dtype=torch.bool, device=features.device)
+            features, frame.slot, torch.zeros(bsize, dtype=torch.bool, device=features.device)
         )  # (B, N, D)
-        group = self.temporal.groups()[index]
-        groups = torch.full((n_patch,), int(group), device=features.device)
+        groups = self._layout(("frame", rho, n_patch), lambda: TokenLayout.of([frame.patch_group] * n_patch))
         pads = torch.ones(bsize, n_patch, dtype=torch.bool, device=features.device)
-        position_ids = self.temporal_positions(torch.arange(index * n_patch, (index + 1) * n_patch), bsize,
+        position_ids = self.temporal_positions(self.temporal.frames.frame_slots(rho, n_patch), bsize,
                                                features.device)  # (B, N): this frame's slots in the block
         _, past_key_values = self._prefix_pass(tokens, groups, pads, groups, pads, position_ids)
-        return HistoryKV(index, tuple(tuple(layer) for layer in past_key_values))
+        return HistoryKV(rho, tuple(tuple(layer) for layer in past_key_values))
 
     def encode_prefix_cached(self, images, img_masks, tokens, masks, history_kv: list[HistoryKV]):
         """The replan's prefix pass over P_std and the queries only, attending to the history frames' cached K/V.
@@ -375,30 +371,29 @@ class TemporalFlowPytorch(PI05Pytorch):
         The KV cache's columns come out as [V_15; V_8 (cached); P_std; q8; q15]; the returned pad masks and groups
         follow that order, which the denoising steps' masks (by group) and positions (P_std's real tokens) respect.
         """
-        n_frames = 0 if self.temporal is None else len(self.temporal.history_index)
-        if sorted(kv.index for kv in history_kv) != list(range(n_frames)) or n_frames == 0:
+        rhos = () if self.temporal is None else self.temporal.frames.rhos
+        if sorted(kv.rho for kv in history_kv) != sorted(rhos) or not rhos:
             raise ValueError(
-                f"cached history for frames {[kv.index for kv in history_kv]}, expected one per history frame "
+                f"cached history for offsets {[kv.rho for kv in history_kv]}, expected one per history frame "
                 f"{self.config.history_frame_offsets}"
             )
-        history_kv = sorted(history_kv, key=lambda kv: kv.index)
+        history_kv = sorted(history_kv, key=lambda kv: self.temporal.frames[kv.rho].slot)  # prefix order
         std_embs, std_pads, _ = self.embed_prefix(images, img_masks, tokens, masks)
-        std_groups = self.std_groups(images, std_embs.shape[1])
+        std_layout = self.std_layout(images, std_embs.shape[1])
         bsize = std_embs.shape[0]
-        temporal = self.temporal_groups()
+        temporal = self.temporal_layout()
         n_hist_tokens = len(history_kv) * self.history_tokens_per_frame
-        query_groups = temporal[n_hist_tokens:]
+        n_queries = len(temporal) - n_hist_tokens
         row_embs, row_pads = std_embs, std_pads
-        if query_groups:
+        if n_queries:
             row_embs = torch.cat([std_embs, self.temporal.tokens.query_tokens(bsize, std_embs.dtype)], dim=1)
-            row_pads = torch.cat([std_pads, std_pads.new_ones(bsize, len(query_groups))], dim=1)
+            row_pads = torch.cat([std_pads, std_pads.new_ones(bsize, n_queries)], dim=1)
         if self._backbone_dtype() == torch.bfloat16:
             row_embs = row_embs.to(torch.bfloat16)
-        device = std_pads.device
-        row_groups = torch.tensor([int(g) for g in std_groups + query_groups], device=device)
-        col_groups = torch.cat([torch.tensor([int(g) for g in temporal[:n_hist_tokens]], device=device), row_groups])
+        row_groups = self._layout(("cached rows", std_layout.groups), lambda: std_layout + temporal[n_hist_tokens:])
+        col_groups = self._layout(("cached cols", std_layout.groups), lambda: temporal[:n_hist_tokens] + row_groups)
         col_pads = torch.cat([std_pads.new_ones(bsize, n_hist_tokens), row_pads], dim=1)
-        position_ids = self.position_ids(std_pads, torch.arange(n_hist_tokens, n_hist_tokens + len(query_groups)))
+        position_ids = self.position_ids(std_pads, range(n_hist_tokens, n_hist_tokens + n_queries))
         # per layer: (B, H_kv, N, D) per frame -> (B, H_kv, H*N, D) in prefix order
         cache = DynamicCache(
             tuple(
@@ -460,46 +455,52 @@ class TemporalFlowPytorch(PI05Pytorch):
             precompute_times=self.precompute_denoise_times,
         )
 
-    def action_readable_cache(self, past_key_values, prefix_pad_masks: Tensor, prefix_groups: Tensor):
+    def action_readable_cache(self, past_key_values, prefix_pad_masks: Tensor, prefix_groups: TokenLayout):
         """The prefix KV cache restricted to the columns actions may read (eq. jointattn: never V8/V15 with queries).
 
         Every denoising step clones the cache and attends over it; columns no action row reads contribute exactly
         nothing (masked, or skipped by the block plan), so dropping them once leaves the velocities unchanged and
         makes each step's cache pi0.5's plus the two queries. multi_frame (actions read the history) keeps all.
-        Returns (cache, pad masks, groups) over the kept columns, in their order.
+        Returns (cache, pad masks, layout) over the kept columns, in their order. Which columns is decided on the host.
         """
-        readable = rule_matrix(self.config.history_mode)[int(TokenGroup.ACTION)].to(prefix_groups.device)
-        keep = readable[prefix_groups]  # (P,) bool
-        if bool(keep.all()):
+        readable = rule_matrix(self.config.history_mode)[int(TokenGroup.ACTION)].tolist()  # (G,) on the host
+        kept = [i for i, g in enumerate(prefix_groups.groups) if readable[g]]
+        if len(kept) == len(prefix_groups):
             return past_key_values, prefix_pad_masks, prefix_groups
-        index = keep.nonzero().squeeze(-1)
-        first, last = int(index[0]), int(index[-1]) + 1
-        contiguous = last - first == index.numel()  # the cached pass's [V15; V8; P_std; q8; q15]: a slice
+        first, last = kept[0], kept[-1] + 1
+        contiguous = last - first == len(kept)  # the cached pass's [V15; V8; P_std; q8; q15]: a slice
+        index = slice(first, last) if contiguous else torch.tensor(kept, device=prefix_pad_masks.device)
 
         def cut(x: Tensor) -> Tensor:  # (B, H_kv, P, D) -> (B, H_kv, kept, D)
-            return x[:, :, first:last] if contiguous else x.index_select(2, index)
+            return x[:, :, index] if contiguous else x.index_select(2, index)
 
         cache = DynamicCache(tuple((cut(k), cut(v), sliding) for k, v, sliding in past_key_values))
-        return cache, prefix_pad_masks[:, index], prefix_groups[index]
+        layout = self._layout(("action readable", prefix_groups.groups),
+                              lambda: TokenLayout(tuple(prefix_groups.groups[i] for i in kept)))
+        return cache, prefix_pad_masks[:, index], layout
 
     def denoise_step(self, prefix_pad_masks, past_key_values, x_t, timestep, *, prefix_groups):
         """One Euler step's velocity (PI05Pytorch.denoise_step) with the action rows of the shared layout."""
         suffix_embs, _, _, adarms_cond = self.embed_suffix(x_t, timestep)
         suffix_len = suffix_embs.shape[1]
         groups, pads = self.sequence_groups(prefix_pad_masks, prefix_groups, suffix_len)
-        plan = self.attention_plan(groups[-suffix_len:], groups)  # action rows over the cached prefix + suffix keys
+        rows = self._layout(("action rows", suffix_len), lambda: groups[-suffix_len:])
+        plan = self.attention_plan(rows, groups, x_t.device)  # action rows over the cached prefix + suffix keys
         # pi05's action positions: right after P_std's real tokens (= training's position_ids), in any column order
-        prefix_offsets = torch.sum(prefix_pad_masks & _is_std(prefix_groups)[None], dim=-1)[:, None]
+        prefix_offsets = torch.sum(prefix_pad_masks & prefix_groups.is_std(x_t.device)[None], dim=-1)[:, None]
         position_ids = prefix_offsets + torch.arange(suffix_len, device=x_t.device)[None]
-        self.paligemma_with_expert.gemma_expert.model.config._attn_implementation = KERNEL_NAME  # noqa: SLF001
-        with block_sparse_attention(plan):  # actions never read V8/V15 (the plan's columns, or the dense mask)
-            outputs_embeds, _ = self.paligemma_with_expert.forward(
-                attention_mask=self.attention_mask_4d(plan, groups[-suffix_len:], pads[:, -suffix_len:], groups, pads),
-                position_ids=position_ids,
-                past_key_values=clone_past_key_values(past_key_values),
-                inputs_embeds=[None, suffix_embs],
-                use_cache=False,
-                adarms_cond=[None, adarms_cond],
-            )
-        suffix_out = outputs_embeds[1][:, -self.config.chunk_size :].to(torch.float32)
+        expert = self.paligemma_with_expert.gemma_expert.model
+        expert.config._attn_implementation = KERNEL_NAME  # noqa: SLF001
+        # PaliGemmaWithExpertModel.forward's suffix-only call, one level down so the plan goes with it (block_plan):
+        # actions never read V8/V15 (the plan's columns, or the dense mask)
+        out = expert.forward(
+            inputs_embeds=suffix_embs,
+            attention_mask=self.attention_mask_4d(plan, rows, pads[:, -suffix_len:], groups, pads),
+            position_ids=position_ids,
+            past_key_values=clone_past_key_values(past_key_values),
+            use_cache=False,
+            adarms_cond=adarms_cond,
+            block_plan=plan,
+        )
+        suffix_out = out.last_hidden_state[:, -self.config.chunk_size :].to(torch.float32)
         return self.action_out_proj(suffix_out)

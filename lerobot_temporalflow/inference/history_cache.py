@@ -89,7 +89,7 @@ class HistoryCache:
         if not offsets or min(offsets) <= 0:
             raise ValueError(f"history offsets {offsets!r}: expected positive frame offsets")
         self.encode = encode
-        # (features (B, N, D), history index) -> that frame's background-pass result; async mode only.
+        # (features (B, N, D), rho) -> the frame's background-pass result in the role of offset rho; async only.
         self.prepare = prepare if mode == "async" else None
         self.offsets = tuple(int(o) for o in offsets)  # prefix order, e.g. (15, 8)
         self.n_action_steps = int(n_action_steps)
@@ -118,7 +118,7 @@ class HistoryCache:
         self.next_replan = 0  # the schedule's next replan step (select_action replans at 0, n, 2n, ...)
         self.frames: dict[int, Tensor] = {}
         self.features: dict[int, Future | Tensor] = {}
-        self.prepared: dict[tuple[int, int], Future | Any] = {}  # (step, history index) -> background-pass result
+        self.prepared: dict[tuple[int, int], Future | Any] = {}  # (step, rho) -> background-pass result
         # Worker exceptions, shared with the done-callbacks (which must not reference self: see _submit).
         self._errors: list[BaseException] = []
         self.encodes_on_critical_path = 0  # history encodes done synchronously at a replan (for tests/benchmarks)
@@ -165,10 +165,10 @@ class HistoryCache:
         return source_step(t, rho)
 
     def _replan_needs(self, r: int) -> tuple[set[int], set[tuple[int, int]]]:
-        """What replan r reads: feature steps (padded history: the full pass) or (step, index) background passes."""
+        """What replan r reads: feature steps (padded history: the full pass) or (step, rho) background passes."""
         sources = [self.source_step(r, rho) for rho in self.offsets]
         if self.prepare is not None and not any(pad for _, pad in sources):
-            return set(), {(s, h) for h, (s, _) in enumerate(sources)}
+            return set(), {(s, rho) for rho, (s, _) in zip(self.offsets, sources, strict=True)}
         return {s for s, _ in sources}, set()
 
     def _scheduled_needs(self) -> tuple[set[int], set[tuple[int, int]]]:
@@ -236,16 +236,16 @@ class HistoryCache:
                 more_steps, more_prepared = self._replan_needs(r)
                 steps |= more_steps
                 prepared |= more_prepared
-            roles = sorted(h for step, h in prepared if step == s)
+            roles = sorted(rho for step, rho in prepared if step == s)
             if s in steps or roles:
                 features = self._submit(lambda frame=frame, encode=self.encode: encode(frame), inputs=(frame,))
                 self.encodes_in_worker += 1
                 if s in steps:
                     self.features[s] = features
-                for h in roles:
+                for rho in roles:
                     # FIFO on one worker: the encode above has finished when this runs
-                    self.prepared[(s, h)] = self._submit(
-                        lambda h=h, features=features, prepare=self.prepare: prepare(features.result(), h)
+                    self.prepared[(s, rho)] = self._submit(
+                        lambda rho=rho, features=features, prepare=self.prepare: prepare(features.result(), rho)
                     )
                     self.prepares_in_worker += 1
         self._evict()
@@ -314,19 +314,19 @@ class HistoryCache:
         self.features[s] = out  # a later replan may read it too (frame 0 at the episode start)
         return out
 
-    def _prepared(self, s: int, h: int) -> Any:
-        entry = self.prepared.get((s, h))
+    def _prepared(self, s: int, rho: int) -> Any:
+        entry = self.prepared.get((s, rho))
         if isinstance(entry, Future):
-            out = self._result(entry, f"preparing step {s} as history frame {h}")
-            self.prepared[(s, h)] = out
+            out = self._result(entry, f"preparing step {s} as the history frame at t-{rho}")
+            self.prepared[(s, rho)] = out
             return out
         if entry is not None:
             return entry
         # off the schedule (a repeated predict_action_chunk): computed here, never read wrong
         self.prepares_on_critical_path += 1
         with torch.no_grad():
-            out = self.prepare(self._feature(s), h)
-        self.prepared[(s, h)] = out
+            out = self.prepare(self._feature(s), rho)
+        self.prepared[(s, rho)] = out
         return out
 
     def _encode_now(self, s: int) -> Tensor:
@@ -356,7 +356,7 @@ class HistoryCache:
         if self._first_full_replan is None and not padded:
             self._first_full_replan = t
             store = self.prepared if use_prepared else self.features
-            keys = [(s, h) for h, s in enumerate(steps)] if use_prepared else steps
+            keys = list(zip(steps, self.offsets, strict=True)) if use_prepared else steps
             ready = sum(key in store for key in keys)
             logger.info(
                 "temporalflow history cache (%s): first replan with full history at step %d reads steps %s "
@@ -365,7 +365,7 @@ class HistoryCache:
             )
         feats = prepared = None
         if use_prepared:
-            prepared = [self._prepared(s, h) for h, s in enumerate(steps)]
+            prepared = [self._prepared(s, rho) for s, rho in zip(steps, self.offsets, strict=True)]
         elif self.mode == "naive":
             feats = torch.stack([self._encode_now(s) for s in steps], dim=1)  # H x (B, N, D) -> (B, H, N, D)
         else:

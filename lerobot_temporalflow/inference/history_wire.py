@@ -13,6 +13,8 @@ server remembers, so repeated, idle or lost requests cannot corrupt the history.
 
 from dataclasses import replace
 
+import torch
+
 HISTORY_SEMANTICS = "temporalflow/history-frame"  # FeatureSpec.semantics of the history features
 PAD_SEMANTICS = "temporalflow/history-is-pad"
 
@@ -47,3 +49,23 @@ def history_feature_specs(camera_spec, offsets: tuple[int, ...]) -> list:
               for rho in offsets]
     pad = FeatureSpec(history_pad_key(camera_spec.name), (len(offsets),), "bool", semantics=PAD_SEMANTICS)
     return [*frames, pad]
+
+
+def as_time_axis(batch: dict, camera: str, offsets: tuple[int, ...]) -> dict:
+    """A request's history features -> the one history format the policy reads, training's: the camera as a time axis
+    (B, H+1, C, H', W') at t-rho..., t (prefix order, then the current frame) and ``<camera>_is_pad`` (B, H+1), as
+    LeRobotDataset writes them for delta timestamps. A batch without history features is returned as it is."""
+    wire = history_feature_names(camera, offsets)
+    if not any(key in batch for key in wire):
+        return batch
+    missing = [key for key in wire if key not in batch]
+    if missing:
+        raise KeyError(f"history features {missing} missing from the batch (a remote request carries {wire})")
+    current = batch[camera]
+    if current.dim() != 4:
+        raise ValueError(f"{camera}: a request with history features carries one (B, C, H, W) current frame, got "
+                         f"{tuple(current.shape)}")
+    frames = torch.stack([batch[history_frame_key(camera, rho)] for rho in offsets] + [current], dim=1)
+    is_pad = batch[history_pad_key(camera)].bool().reshape(current.shape[0], len(offsets))  # (B, H)
+    is_pad = torch.cat([is_pad, is_pad.new_zeros(current.shape[0], 1)], dim=1)  # the current frame is real
+    return {**{k: v for k, v in batch.items() if k not in wire}, camera: frames, f"{camera}_is_pad": is_pad}

@@ -20,9 +20,11 @@ Rules (row = query token, column = key token):
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass, field
 from enum import IntEnum
 
 import torch
+from torch import Tensor
 
 
 class TokenGroup(IntEnum):
@@ -90,10 +92,76 @@ def rule_matrix(mode: str) -> torch.Tensor:
     return rule
 
 
-def build_attention_mask(groups: torch.Tensor, pad_masks: torch.Tensor, mode: str) -> torch.Tensor:
+@dataclass(frozen=True)
+class TokenLayout:
+    """The token group of every position of a sequence, held on the host.
+
+    A layout depends on the cameras, the prompt budget and the mode only, never on values, so everything derived from
+    it (the block plan, P_std's length, a frame's positions, the action-readable columns) is computed here on the host:
+    nothing is read back from the device in a training or denoising step. ``ids(device)`` is the (T,) long tensor the
+    mask builders index, made once per device.
+    """
+
+    groups: tuple[int, ...]
+    _tensors: dict = field(default_factory=dict, compare=False, hash=False, repr=False)
+
+    @classmethod
+    def of(cls, groups) -> TokenLayout:
+        """From TokenGroups or ints (host values; never a device tensor, which would have to be read back)."""
+        if isinstance(groups, Tensor):
+            raise TypeError("TokenLayout.of takes host group ids; a tensor would be read back from the device")
+        return cls(tuple(int(g) for g in groups))
+
+    def __len__(self) -> int:
+        return len(self.groups)
+
+    def __add__(self, other: TokenLayout) -> TokenLayout:
+        return TokenLayout(self.groups + other.groups)
+
+    def __getitem__(self, index: slice) -> TokenLayout:
+        return TokenLayout(self.groups[index])
+
+    def _tensor(self, key: str, device, make) -> Tensor:
+        device = torch.device(device)
+        if (key, device) not in self._tensors:
+            # A tensor made under torch.inference_mode (lerobot-eval) could not be saved for a later training
+            # backward: make it as an ordinary tensor.
+            with torch.inference_mode(False):
+                self._tensors[(key, device)] = make().to(device)
+        return self._tensors[(key, device)]
+
+    def ids(self, device) -> Tensor:
+        """(T,) long group ids on ``device``."""
+        return self._tensor("ids", device, lambda: torch.tensor(self.groups, dtype=torch.long))
+
+    def is_std(self, device) -> Tensor:
+        """(T,) bool: P_std positions (V0 of every camera and L, pi05's own prefix)."""
+        return self._tensor("std", device, lambda: torch.tensor([g in _STD_IDS for g in self.groups]))
+
+    @functools.cached_property
+    def std_len(self) -> int:
+        """Number of P_std positions, wherever they sit (the cached replan has the history columns first)."""
+        return sum(g in _STD_IDS for g in self.groups)
+
+    def positions(self, group: TokenGroup) -> list[int]:
+        """Indices of ``group``'s positions, in order."""
+        return [i for i, g in enumerate(self.groups) if g == int(group)]
+
+    def names(self) -> list[str]:
+        return [GROUP_NAMES[TokenGroup(g)] for g in self.groups]
+
+
+_STD_IDS = frozenset(int(g) for g in _P_STD)
+
+
+def _group_ids(groups: TokenLayout | Tensor, device) -> Tensor:
+    return groups.ids(device) if isinstance(groups, TokenLayout) else groups
+
+
+def build_attention_mask(groups: TokenLayout | Tensor, pad_masks: Tensor, mode: str) -> Tensor:
     """The may-attend matrix of one sequence over itself.
 
-    groups: (T,) or (B, T) long TokenGroup ids of every position (prefix then suffix).
+    groups: the layout, or (T,) / (B, T) long TokenGroup ids of every position (prefix then suffix).
     pad_masks: (B, T) bool, True = real token.
     Returns (B, T, T) bool, allowed[b, i, j] = token i may attend to token j.
     """
@@ -101,15 +169,16 @@ def build_attention_mask(groups: torch.Tensor, pad_masks: torch.Tensor, mode: st
 
 
 def build_cross_mask(
-    row_groups: torch.Tensor, row_pads: torch.Tensor, col_groups: torch.Tensor, col_pads: torch.Tensor, mode: str
-) -> torch.Tensor:
+    row_groups: TokenLayout | Tensor, row_pads: Tensor, col_groups: TokenLayout | Tensor, col_pads: Tensor, mode: str
+) -> Tensor:
     """The may-attend matrix of query rows over key columns in any order (the same rules, by group).
 
     A replan whose history keys/values come from the background pass has the history columns first in its KV
     cache, then P_std and the queries: the rules depend on groups only, so the column order does not matter.
-    row_groups (Tq,) or (B, Tq), row_pads (B, Tq); col_groups (Tk,) or (B, Tk), col_pads (B, Tk).
-    Returns (B, Tq, Tk) bool.
+    row_groups: layout or (Tq,) / (B, Tq) ids, row_pads (B, Tq); col_groups: layout or (Tk,) / (B, Tk), col_pads
+    (B, Tk). Returns (B, Tq, Tk) bool.
     """
+    row_groups, col_groups = _group_ids(row_groups, row_pads.device), _group_ids(col_groups, col_pads.device)
     rule = rule_matrix(mode).to(row_groups.device)
     if row_groups.dim() == 1 and col_groups.dim() == 1:  # one layout for the batch: index (Tq, Tk) once
         allowed = rule[row_groups[:, None], col_groups[None, :]][None]  # (1, Tq, Tk)
@@ -121,5 +190,7 @@ def build_cross_mask(
     return allowed & col_pads[:, None, :] & row_pads[:, :, None]
 
 
-def group_names(groups: torch.Tensor) -> list[str]:
+def group_names(groups: TokenLayout | Tensor) -> list[str]:
+    if isinstance(groups, TokenLayout):
+        return groups.names()
     return [GROUP_NAMES[TokenGroup(int(g))] for g in groups.tolist()]

@@ -20,21 +20,20 @@ layout mask, and the (Tq, Tk) matrix is never built (A/B in one run, 2-core CPU,
 step 3.7 % faster at tiny, 7.2 % at small). The only rows this changes are padded ones, which then read their
 block's real keys: still read by nobody.
 
-The plan is handed to the kernel through a context variable set around ``PaliGemmaWithExpertModel.forward``;
-without an active plan, or for attention calls whose lengths do not match it, the kernel is transformers' eager one.
+The plan is passed explicitly: to the joint training layer as pi05's ``attention_fn`` (``joint_attention``), to the
+prefix-only and suffix-only passes as the ``block_plan`` keyword of the language model's forward (``dispatch_attention``).
+Without a plan the kernel is transformers' eager one; a plan whose lengths do not match the attention is an error.
 """
 
 from __future__ import annotations
 
-import contextlib
-import contextvars
 import functools
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-from .attention_layout import rule_matrix
+from .attention_layout import TokenLayout, rule_matrix
 
 
 @dataclass(frozen=True)
@@ -60,17 +59,18 @@ def _num_cols(cols: slice | Tensor, k_len: int) -> int:
     return len(range(*cols.indices(k_len))) if isinstance(cols, slice) else int(cols.numel())
 
 
-def plan_blocks(row_groups: Tensor, col_groups: Tensor, mode: str) -> BlockPlan:
-    """Plan for query positions with groups ``row_groups`` (Tq,) over keys with groups ``col_groups`` (Tk,).
+def plan_blocks(row_layout: TokenLayout, col_layout: TokenLayout, mode: str, device="cpu") -> BlockPlan:
+    """Plan for query positions laid out as ``row_layout`` over keys laid out as ``col_layout``.
 
     The rows of a group read the columns whose group its rule allows (attention_layout._RULES); consecutive rows
     with the same readable set form one block. Padding stays in the additive mask, which is sliced per block.
+    Planned on the host from the layouts (no device read-back); ``device`` only holds a non-contiguous column index.
     """
-    return _plan(tuple(row_groups.tolist()), tuple(col_groups.tolist()), mode, col_groups.device)
+    return _plan(row_layout.groups, col_layout.groups, mode, torch.device(device))
 
 
 @functools.lru_cache(maxsize=64)  # one layout per (cameras, token length, mode): planned once, not every step
-def _plan(row_groups: tuple[int, ...], col_groups: tuple[int, ...], mode: str, device) -> BlockPlan:
+def _plan(row_groups: tuple[int, ...], col_groups: tuple[int, ...], mode: str, device: torch.device) -> BlockPlan:
     # A cached index made under torch.inference_mode (lerobot-eval, select_action) could not be used by a later
     # training forward ("Inference tensors cannot be saved for backward"): build it as an ordinary tensor.
     with torch.inference_mode(False):
@@ -115,20 +115,6 @@ def _check_eager_mask(query: Tensor, attention_mask: Tensor | None) -> None:
         )
 
 
-_ACTIVE_PLAN: contextvars.ContextVar[BlockPlan | None] = contextvars.ContextVar("temporalflow_block_plan", default=None)
-
-
-@contextlib.contextmanager
-def block_sparse_attention(plan: BlockPlan | None):
-    """Within this context pi05's joint attention evaluates ``plan``'s blocks only (None: dense, as pi05)."""
-    install()
-    token = _ACTIVE_PLAN.set(plan)
-    try:
-        yield
-    finally:
-        _ACTIVE_PLAN.reset(token)
-
-
 def _repeat_kv(x: Tensor, n_rep: int) -> Tensor:
     # (B, H_kv, T, D) -> (B, H_kv * n_rep, T, D), as transformers' repeat_kv
     if n_rep == 1:
@@ -168,19 +154,31 @@ _INSTALLED = False
 KERNEL_NAME = "temporalflow_block_sparse"  # transformers AttentionInterface name (GemmaAttention paths)
 
 
-def dispatch_attention(module, query, key, value, attention_mask, scaling=None, dropout=0.0, **kwargs):
-    """eager_attention_forward's signature; follows the active plan when its lengths match, else is eager."""
+def _check_plan(plan: BlockPlan, query: Tensor, key: Tensor) -> None:
+    if (query.shape[2], key.shape[2]) != (plan.q_len, plan.k_len):
+        raise RuntimeError(
+            f"block plan for {plan.q_len} query rows x {plan.k_len} keys given to an attention over "
+            f"{query.shape[2]} x {key.shape[2]}: the plan was made for another layout"
+        )
+
+
+def dispatch_attention(module, query, key, value, attention_mask, scaling=None, dropout=0.0, block_plan=None,
+                       **kwargs):
+    """eager_attention_forward's signature plus ``block_plan``: the plan's blocks, or eager without one.
+
+    ``block_plan`` reaches here as a keyword of the language model's forward, which transformers' GemmaAttention
+    (via LeRobot's PiGemma decoder layers) hands on to its attention interface."""
     from transformers.models.gemma import modeling_gemma
 
-    plan = _ACTIVE_PLAN.get()
     if scaling is None:
         scaling = module.scaling
-    if plan is None or (query.shape[2], key.shape[2]) != (plan.q_len, plan.k_len):
+    if block_plan is None:
         _check_eager_mask(query, attention_mask)
         return modeling_gemma.eager_attention_forward(
             module, query, key, value, attention_mask, scaling, dropout=dropout, **kwargs
         )
-    return blockwise_attention(module, query, key, value, attention_mask, scaling, plan, dropout=dropout)
+    _check_plan(block_plan, query, key)
+    return blockwise_attention(module, query, key, value, attention_mask, scaling, block_plan, dropout=dropout)
 
 
 def joint_attention(self_attn, query, key, value, attention_mask, scaling, part: str,
@@ -188,14 +186,14 @@ def joint_attention(self_attn, query, key, value, attention_mask, scaling, part:
     """pi05's ``attention_fn`` hook of the joint layer (``modeling_pi05.compute_layer_complete``'s ``attend``): the
     plan's blocks, or transformers' eager kernel (pi05's default) without one. ``part`` is "vlm"/"action" only under
     knowledge insulation, whose split rows the plan does not describe: eager there.
-    ``plan``: bound by the caller (functools.partial) so that a gradient-checkpointing recompute, which runs in
-    backward outside block_sparse_attention's context, evaluates the same blocks; None: the active plan."""
+    ``plan`` is bound by the caller (functools.partial), so a gradient-checkpointing recompute in backward evaluates
+    the same blocks."""
     from transformers.models.gemma import modeling_gemma
 
-    plan = plan if plan is not None else _ACTIVE_PLAN.get()
-    if plan is None or part != "all" or (query.shape[2], key.shape[2]) != (plan.q_len, plan.k_len):
+    if plan is None or part != "all":
         _check_eager_mask(query, attention_mask)
         return modeling_gemma.eager_attention_forward(self_attn, query, key, value, attention_mask, scaling)[0]
+    _check_plan(plan, query, key)
     return blockwise_attention(self_attn, query, key, value, attention_mask, scaling, plan)[0]
 
 
@@ -205,7 +203,7 @@ def install() -> None:
     The joint training layer takes the kernel through pi05's own ``attention_fn`` argument (``joint_attention``);
     the prefix-only / suffix-only passes run transformers' GemmaAttention, which dispatches on
     ``config._attn_implementation`` through this registry (the caller sets ``KERNEL_NAME`` where pi05 sets "eager",
-    modeling_pi05.py sample_actions / denoise_step).
+    modeling_pi05.py sample_actions / denoise_step) and passes the plan as the ``block_plan`` keyword.
     """
     global _INSTALLED
     if _INSTALLED:  # entered on every forward and denoising step: nothing to redo

@@ -7,7 +7,6 @@ from __future__ import annotations
 import pytest
 import torch
 
-from lerobot_temporalflow.temporal import TokenGroup
 from lerobot_temporalflow.temporal_model import History
 from tests.inference.test_policy_history import configured, raw_obs, seeded_noise
 from tests.policy.tiny import make_policy_and_processors
@@ -34,6 +33,12 @@ def history_features(policy, batch=3, seed=1):
     n_hist = len(policy.config.history_frame_offsets)
     frames = torch.rand(batch, n_hist, 3, 60, 80, generator=torch.Generator().manual_seed(seed))
     return policy._encode_history(frames, torch.zeros(batch, n_hist, dtype=torch.bool))
+
+
+def prepare_every_frame(model, config, history):
+    """The background pass of each history frame in its role, keyed by its offset."""
+    return [model.prepare_history_frame(history.features[:, slot], rho)
+            for slot, rho in enumerate(config.history_frame_offsets)]
 
 
 def run_rollout(policy, pre, mode, n_action_steps, steps=100, reset_at=50, batch=3):
@@ -103,8 +108,8 @@ def test_bf16_history_kv_equal_the_full_pass_bit_for_bit(bf16_bundle):
     history = history_features(policy)
     with torch.no_grad():
         _, full_kv, _, groups = model.encode_prefix(images, img_masks, tokens, masks, history)
-        prepared = [model.prepare_history_frame(history.features[:, h], h) for h in range(history.features.shape[1])]
-    n_std = int(((groups == int(TokenGroup.IMAGE)) | (groups == int(TokenGroup.LANGUAGE))).sum())
+        prepared = prepare_every_frame(model, policy.config, history)
+    n_std = groups.std_len
     n = model.history_tokens_per_frame
     for h, frame in enumerate(prepared):
         cols = slice(n_std + h * n, n_std + (h + 1) * n)
@@ -131,14 +136,14 @@ def test_queries_final_states_and_history_kv_equal_the_full_pass(bundles, mode):
     history = history_features(policy)
     with torch.no_grad():
         full_out, full_kv, _, full_groups = model.encode_prefix(images, img_masks, tokens, masks, history)
-        prepared = [model.prepare_history_frame(history.features[:, h], h) for h in range(history.features.shape[1])]
+        prepared = prepare_every_frame(model, policy.config, history)
         cached_out, cached_kv, cached_pads, cached_groups = model.encode_prefix_cached(
             images, img_masks, tokens, masks, prepared
         )
-    n_std = int(((full_groups == int(TokenGroup.IMAGE)) | (full_groups == int(TokenGroup.LANGUAGE))).sum())
+    n_std = full_groups.std_len
     n_hist = history.features.shape[1] * model.history_tokens_per_frame
     # rows of the cached pass: [P_std; queries]; of the full pass: [P_std; history; queries]
-    assert torch.equal(cached_groups[:n_hist], full_groups[n_std : n_std + n_hist])
+    assert cached_groups[:n_hist] == full_groups[n_std : n_std + n_hist]
     assert (cached_out[:, :n_std] - full_out[:, :n_std]).abs().max() <= TOL
     if mode != "multi_frame":
         queries = (cached_out[:, n_std:] - full_out[:, n_std + n_hist :]).abs().max().item()
@@ -164,9 +169,9 @@ def test_history_positions_and_kv_do_not_depend_on_the_prompt(bundles):
         images, img_masks, tokens, masks = model_inputs(policy, pre, task=task)
         with torch.no_grad():
             _, kv, pads, groups = model.encode_prefix(images, img_masks, tokens, masks, history)
-        n_std = int(((groups == int(TokenGroup.IMAGE)) | (groups == int(TokenGroup.LANGUAGE))).sum())
-        n_temporal = groups.shape[0] - n_std
-        pos = model.position_ids(pads[:, :n_std], torch.arange(n_temporal), suffix_len=4)
+        n_std = groups.std_len
+        n_temporal = len(groups) - n_std
+        pos = model.position_ids(pads[:, :n_std], range(n_temporal), suffix_len=4)
         real = int(pads[0, :n_std].sum())
         assert pos[0, n_std + n_temporal :].tolist() == list(range(real, real + 4))  # pi05's action positions
         assert pos[0, :n_std][pads[0, :n_std]].tolist() == list(range(real))  # pi05's P_std positions
@@ -192,9 +197,11 @@ def test_cached_history_must_cover_every_frame(bundles):
     model = policy.model
     images, img_masks, tokens, masks = model_inputs(policy, pre)
     history = history_features(policy)
-    one = [model.prepare_history_frame(history.features[:, 0], 0)]
-    with pytest.raises(ValueError, match=r"cached history for frames \[0\], expected one per history frame \(15, 8\)"):
+    one = [model.prepare_history_frame(history.features[:, 0], 15)]
+    with pytest.raises(ValueError, match=r"cached history for offsets \[15\], expected one per history frame \(15, 8\)"):
         model.encode_prefix_cached(images, img_masks, tokens, masks, one)
+    with pytest.raises(ValueError, match=r"no history frame at offset 3: .* t-\(15, 8\)"):
+        model.prepare_history_frame(history.features[:, 0], 3)
     assert isinstance(history, History)
 
 
@@ -211,8 +218,8 @@ def test_denoising_over_the_action_readable_columns_equals_the_whole_cache(bundl
     _, kv, pads, groups = model.encode_prefix(images, img_masks, tokens, masks, history)
     pruned_kv, pruned_pads, pruned_groups = model.action_readable_cache(kv, pads, groups)
     n_hist = history.features.shape[1] * model.history_tokens_per_frame
-    expected_len = groups.shape[0] - (n_hist if mode == "queries" else 0)
-    assert pruned_groups.shape[0] == expected_len == pruned_kv.get_seq_length() == pruned_pads.shape[1]
+    expected_len = len(groups) - (n_hist if mode == "queries" else 0)
+    assert len(pruned_groups) == expected_len == pruned_kv.get_seq_length() == pruned_pads.shape[1]
     with torch.no_grad():
         pruned = model.sample_actions(images, img_masks, tokens, masks, noise=noise.clone(), history=history)
         monkeypatch.setattr(type(model), "action_readable_cache", lambda self, kv, pads, groups: (kv, pads, groups))

@@ -208,9 +208,9 @@ def test_replans_on_an_irregular_schedule_read_the_latest_step():
     cache.close()
 
 
-def prepare(features: torch.Tensor, index: int) -> tuple[torch.Tensor, int]:
-    """A stand-in background pass that keeps what it was given: (features, history index)."""
-    return features.clone(), index
+def prepare(features: torch.Tensor, rho: int) -> tuple[torch.Tensor, int]:
+    """A stand-in background pass that keeps what it was given: (features, offset rho of its role)."""
+    return features.clone(), rho
 
 
 @pytest.mark.parametrize("n_action_steps", [16, 1, 5, 7])
@@ -234,8 +234,8 @@ def test_prepared_history_is_the_frame_in_its_role_at_every_full_replan(n_action
         else:
             assert replan.features is None
             for h, (src, _) in enumerate(expected):
-                features, index = replan.prepared[h]
-                assert index == h and torch.equal(features, encode(frame_of(src))), (t, h)
+                features, rho = replan.prepared[h]
+                assert rho == OFFSETS[h] and torch.equal(features, encode(frame_of(src))), (t, h)
     full = [t for t, r in replans if r.prepared is not None]
     assert full and cache.prepares_in_worker >= 2 * len(full)
     assert cache.prepares_on_critical_path == 0 and cache.encodes_on_critical_path <= 1  # frame 0, at step 0
@@ -252,8 +252,8 @@ def test_off_schedule_replan_prepares_on_the_critical_path_and_is_never_wrong():
             cache.history_at_replan()
     replan = cache.history_at_replan()  # step 39: not on the schedule (next is 48)
     assert replan.sources == [24, 31]
-    assert [(torch.equal(f, encode(frame_of(src))), i) for (f, i), src in zip(replan.prepared, [24, 31])] == [
-        (True, 0), (True, 1)
+    assert [(torch.equal(f, encode(frame_of(src))), rho) for (f, rho), src in zip(replan.prepared, [24, 31])] == [
+        (True, OFFSETS[0]), (True, OFFSETS[1])
     ]
     assert cache.prepares_on_critical_path == 2
     cache.close()
@@ -266,7 +266,7 @@ def test_naive_mode_never_prepares():
 
 
 def test_worker_exception_in_prepare_reraises_in_the_caller():
-    def failing(features, index):
+    def failing(features, rho):
         raise FloatingPointError("boom in the VLM pass")
 
     cache = HistoryCache(encode, OFFSETS, 16, "async", prepare=failing)

@@ -5,6 +5,7 @@ import torch
 from transformers.models.gemma import modeling_gemma
 
 from lerobot_temporalflow.temporal import TokenGroup, build_attention_mask
+from lerobot_temporalflow.temporal.attention_layout import TokenLayout
 from lerobot_temporalflow.temporal import block_attention
 from lerobot_temporalflow.temporal.block_attention import (
     blockwise_attention,
@@ -27,7 +28,7 @@ def layout(mode, n_img=6, n_lang=4, n_hist=5, chunk=3):
         groups += [G.QUERY_8]
     if mode in ("queries", "q15_only"):
         groups += [G.QUERY_15]
-    return torch.tensor([int(g) for g in groups + [G.ACTION] * chunk])
+    return TokenLayout.of(groups + [G.ACTION] * chunk)
 
 
 class _Attn:  # what eager_attention_forward reads from the attention module
@@ -88,9 +89,8 @@ def test_key_padding_mask_under_a_plan_equals_the_layout_mask(mode):
     reads = allowed.any(-1)
     assert not reads.all()  # the padded rows: read by nobody, they now read their block's real keys instead
     torch.testing.assert_close(sparse[reads], dense[reads], rtol=0, atol=1e-6)
-    # the same through the two entry points the policy uses, with the plan active / bound
-    with block_attention.block_sparse_attention(plan):
-        via_dispatch, _ = dispatch_attention(_Attn(), q, k, v, keys, 0.25)
+    # the same through the two entry points the policy uses: the plan as the language model's keyword / bound
+    via_dispatch, _ = dispatch_attention(_Attn(), q, k, v, keys, 0.25, block_plan=plan)
     torch.testing.assert_close(via_dispatch, sparse, rtol=0, atol=0)
     torch.testing.assert_close(joint_attention(_Attn(), q, k, v, keys, 0.25, "all", plan=plan), sparse, rtol=0, atol=0)
 
@@ -101,9 +101,31 @@ def test_a_key_padding_mask_never_reaches_the_eager_kernel():
     q, k, v = torch.randn(1, 8, t, 16), torch.randn(1, 2, t, 16), torch.randn(1, 2, t, 16)
     keys = key_padding_mask(torch.ones(1, t, dtype=torch.bool))
     with pytest.raises(RuntimeError, match="key_padding_mask is only valid where its plan"):
-        dispatch_attention(_Attn(), q, k, v, keys, 0.25)  # no active plan
+        dispatch_attention(_Attn(), q, k, v, keys, 0.25)  # no plan
     with pytest.raises(RuntimeError, match="key_padding_mask is only valid where its plan"):
         joint_attention(_Attn(), q, k, v, keys, 0.25, "vlm", plan=plan_blocks(groups, groups, "queries"))  # KI rows
+
+
+def test_a_plan_for_another_layout_is_an_error_not_a_fallback():
+    groups = layout("queries")
+    t = len(groups)
+    q, k, v = torch.randn(1, 8, t, 16), torch.randn(1, 2, t, 16), torch.randn(1, 2, t, 16)
+    keys = key_padding_mask(torch.ones(1, t, dtype=torch.bool))
+    other = plan_blocks(groups[:-1], groups[:-1], "queries")  # one position short
+    with pytest.raises(RuntimeError, match=f"block plan for {t - 1} query rows x {t - 1} keys given to an attention "
+                                           f"over {t} x {t}"):
+        dispatch_attention(_Attn(), q, k, v, keys, 0.25, block_plan=other)
+    with pytest.raises(RuntimeError, match="made for another layout"):
+        joint_attention(_Attn(), q, k, v, keys, 0.25, "all", plan=other)
+
+
+def test_a_layout_is_planned_on_the_host_never_from_a_device_tensor():
+    with pytest.raises(TypeError, match="host group ids"):
+        TokenLayout.of(torch.tensor([0, 1]))
+    groups = layout("queries")
+    assert groups.std_len == 10 and groups.positions(G.QUERY_8) == [20] and groups.positions(G.HISTORY_8)[0] == 15
+    assert torch.equal(groups.ids("cpu"), torch.tensor(groups.groups)) and groups.ids("cpu") is groups.ids("cpu")
+    assert groups.is_std("cpu").tolist() == [True] * 10 + [False] * 15
 
 
 @pytest.mark.parametrize("mode", ["queries", "multi_frame"])
@@ -141,7 +163,7 @@ def test_policy_block_sparse_matches_dense_and_is_used(tiny_dataset, mode, monke
 
 def test_a_plan_first_made_in_inference_mode_serves_a_training_backward():
     groups = layout("queries")
-    groups = torch.cat([groups, torch.tensor([int(G.ACTION)])])  # a layout no other test plans
+    groups = groups + TokenLayout.of([G.ACTION])  # a layout no other test plans
     with torch.inference_mode():
         plan = plan_blocks(groups, groups, "queries")  # cached here, as lerobot-eval would
     assert plan_blocks(groups, groups, "queries") is plan

@@ -359,10 +359,10 @@ def test_queries_read_the_discretised_state(tiny_dataset, queries_bundle):
     (tokens0, out0, groups), (tokens1, out1, _) = states
     assert not torch.equal(tokens0, tokens1)  # the state is in the prompt
     for group in (TokenGroup.QUERY_8, TokenGroup.QUERY_15):
-        z = groups == int(group)
+        z = groups.ids("cpu") == int(group)
         assert (out0[:, z] - out1[:, z]).abs().amax(dim=(1, 2)).min() > 1e-6, group  # every row's query moved
     for group in (TokenGroup.HISTORY_15, TokenGroup.HISTORY_8):
-        patches = groups == int(group)
+        patches = groups.ids("cpu") == int(group)
         assert torch.equal(out0[:, patches], out1[:, patches]), group
 
 

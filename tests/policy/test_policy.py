@@ -137,7 +137,7 @@ def test_p_std_hidden_states_are_bit_identical_whatever_the_history(policy_bundl
     for b in (batch, _perturb_history(batch)):
         images, img_masks, tokens, masks, history = policy._model_inputs(b)
         prefix_out, _, _, groups = policy.model.encode_prefix(images, img_masks, tokens, masks, history)
-        outs.append((prefix_out, groups))
+        outs.append((prefix_out, groups.ids("cpu")))
     p_std = outs[0][1] <= TokenGroup.LANGUAGE
     n_img = int((outs[0][1] == TokenGroup.IMAGE).sum())
     real = torch.cat([torch.ones(4, n_img, dtype=torch.bool), batch["observation.language.attention_mask"].bool()], 1)
