@@ -22,7 +22,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from lerobot_temporalflow.sim.cli_runs import parse_train_losses, run_logged, subprocess_env  # noqa: E402
+from lerobot_temporalflow.experiments.cli_runs import parse_train_losses, run_logged, subprocess_env  # noqa: E402
 
 BIN = Path(sys.executable).parent
 # the two CI covers (tests/policy/test_multiprocess_training.py) last

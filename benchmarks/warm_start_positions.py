@@ -80,7 +80,7 @@ def warm_started_checkpoint(pi05_ckpt: Path, train_root: Path, out: Path) -> Pat
 
 def record_and_train(out: Path) -> tuple[Path, Path, Path]:
     from lerobot_temporalflow.sim.so101 import record_so101_dataset
-    from lerobot_temporalflow.sim.so101_runs import train
+    from lerobot_temporalflow.experiments.so101_runs import train
 
     train_root, heldout_root = out / "so101_train", out / "so101_heldout"
     if not train_root.exists():
@@ -106,7 +106,7 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     torch.set_num_threads(1)
 
-    from lerobot_temporalflow.sim.so101_runs import offline_action_loss
+    from lerobot_temporalflow.experiments.so101_runs import offline_action_loss
 
     if args.record:
         args.pi05, args.train_root, args.heldout_root = record_and_train(args.out)

@@ -24,7 +24,7 @@ for _k, _v in {"HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "WANDB_MODE": 
     os.environ.setdefault(_k, _v)
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
-from lerobot_temporalflow.sim.cli_runs import parse_train_losses, run_logged, tiny_train_argv  # noqa: E402
+from lerobot_temporalflow.experiments.cli_runs import parse_train_losses, run_logged, tiny_train_argv  # noqa: E402
 
 VENV_BIN = Path(sys.executable).parent
 

@@ -31,7 +31,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
 
-    from lerobot_temporalflow.sim.so101_runs import quickstart
+    from lerobot_temporalflow.experiments.so101_runs import quickstart
 
     result = quickstart(args.out, episodes=args.episodes, steps=args.steps, eval_episodes=args.eval_episodes,
                         seed=args.seed, batch_size=args.batch_size)

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_temporalflow.diagnostics import diagnose
-from lerobot_temporalflow.sim.so101_runs import train
+from lerobot_temporalflow.experiments.so101_runs import train
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -22,7 +22,7 @@ from pathlib import Path
 from lerobot_temporalflow.sim.so101 import (RECORDING_META, label_so101_dataset, record_so101_dataset,
                                             recorded_spawn_jitter)
 from lerobot_temporalflow.sim.so101_env import FPS
-from lerobot_temporalflow.sim.so101_runs import evaluate, offline_action_loss, train
+from lerobot_temporalflow.experiments.so101_runs import evaluate, offline_action_loss, train
 from lerobot_temporalflow.video_backend import announce_video_backend
 
 MODELS = {  # row name -> (history_mode, MEM (memory_frames, memory_stride) or None); tiny preset for all

@@ -44,8 +44,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 
-from lerobot_temporalflow.sim.cli_runs import VENV_BIN, run_logged, tiny_train_argv, wilson_interval  # noqa: E402
-from lerobot_temporalflow.sim.so101_runs import history_flags  # noqa: E402
+from lerobot_temporalflow.experiments.cli_runs import VENV_BIN, run_logged, tiny_train_argv, wilson_interval  # noqa: E402
+from lerobot_temporalflow.experiments.so101_runs import history_flags  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 

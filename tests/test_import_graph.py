@@ -116,3 +116,14 @@ def test_the_package_has_no_import_cycles():
     assert f"{PACKAGE}.data.label_store" in edges[f"{PACKAGE}.data"]  # and read the imports
     cycles = find_cycles(edges)
     assert not cycles, "import cycles:\n" + "\n".join(" -> ".join(c) for c in cycles)
+
+
+def test_only_the_experiments_import_the_experiment_runners():
+    """The runners sit in one subpackage that says what they are; the policy, the labelling and the simulator
+    adapters never import it (the examples and benchmarks do)."""
+    modules = package_modules()
+    runners = {m for m in modules if m.startswith(f"{PACKAGE}.experiments")}
+    assert f"{PACKAGE}.experiments.so101_runs" in runners and f"{PACKAGE}.experiments.cli_runs" in runners
+    edges = import_edges(modules)
+    importers = sorted(m for m, targets in edges.items() if targets & runners and m not in runners)
+    assert not importers, f"modules outside experiments/ import the runners: {importers}"

@@ -1,2 +1,3 @@
-"""Simulation: SO-101 pick-and-place (recorder, env with a visible goal, runners), LIBERO set-up / calibration /
-scripted demos, and a toy env for CI. Each simulator package is imported only when its env is built."""
+"""Simulator adapters: SO-101 pick-and-place (recorder, env with a visible goal) and sweep, LIBERO set-up /
+calibration / scripted demos, gym-aloha, and a toy env for CI (the experiments that use them:
+lerobot_temporalflow.experiments). Each simulator package is imported only when its env is built."""

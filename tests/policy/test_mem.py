@@ -254,7 +254,7 @@ def test_so101_rows_train_mem_through_the_same_runner():
     import draccus
 
     from lerobot_temporalflow import TemporalFlowConfig
-    from lerobot_temporalflow.sim.so101_runs import history_flags
+    from lerobot_temporalflow.experiments.so101_runs import history_flags
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "examples"))
     try:

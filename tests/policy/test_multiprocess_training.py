@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_temporalflow.sim.cli_runs import parse_train_losses, run_logged
+from lerobot_temporalflow.experiments.cli_runs import parse_train_losses, run_logged
 from tests.policy.tiny import make_policy_and_processors, training_batch
 
 VENV_BIN = Path(sys.executable).parent

@@ -192,7 +192,7 @@ def test_experiment_runs_every_stage_and_resumes_a_killed_training(tmp_path):
     shutil.rmtree(run / "eval")
     res = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=1500, cwd=tmp_path)
     assert res.returncode == 0, (res.stdout + res.stderr)[-4000:]
-    from lerobot_temporalflow.sim.cli_runs import parse_train_losses
+    from lerobot_temporalflow.experiments.cli_runs import parse_train_losses
 
     logs = sorted(run.glob("train.*.log"))
     assert len(logs) == 2

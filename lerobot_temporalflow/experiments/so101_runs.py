@@ -1,7 +1,7 @@
 """Train / evaluate on SO-101 through LeRobot's own CLIs (`lerobot-train`, `lerobot-eval`), offline action loss on
 held-out episodes, and the quickstart (record -> label -> train -> eval -> flow picture -> report).
 
-    python -m lerobot_temporalflow.sim.so101_runs quickstart --out DIR   # record, label, train, eval, picture, report
+    python -m lerobot_temporalflow.experiments.so101_runs quickstart --out DIR   # record, label, train, eval, picture, report
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_temporalflow.sim.cli_runs import (
+from lerobot_temporalflow.experiments.cli_runs import (
     VENV_BIN,
     parse_train_losses,
     run_logged,
@@ -191,7 +191,7 @@ def quickstart(out="outputs/quickstart_so101", *, episodes: int = 12, steps: int
 
 # ----------------------------------------------------------------------------------------------- CLI
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m lerobot_temporalflow.sim.so101_runs",
+    p = argparse.ArgumentParser(prog="python -m lerobot_temporalflow.experiments.so101_runs",
                                 description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     q = sub.add_parser("quickstart", help="record, label, train, eval, draw (see quickstart())")
