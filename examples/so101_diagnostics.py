@@ -7,7 +7,9 @@ training log.
     python examples/so101_diagnostics.py --steps 240 --rows queries:1 multi_frame queries:0 queries:10 none
 
 A row is `history_mode[:lambda]` (lambda = --policy.flow_loss_weight, default 1). Writes <out>/report.md (the tables,
-also printed) and <out>/diag/<row>/{diagnostics.json, flow_fields.png}.
+also printed) and <out>/diag/<row>/{diagnostics.json, flow_fields.png}. A row whose diagnostics.json was measured
+with the same settings is read back, not trained again, so a stopped run goes on where it was (a row killed
+mid-training starts again); --fresh measures every row anew.
 """
 
 from __future__ import annotations
@@ -81,6 +83,7 @@ def main(argv=None):
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-frames", type=int, default=96, help="held-out frames the diagnostic evaluates")
+    p.add_argument("--fresh", action="store_true", help="train and diagnose every row again, finished or not")
     a = p.parse_args(argv)
     train_root = (a.train_root or a.data / "so101_train").resolve()
     held_root = (a.heldout_root or a.data / "so101_heldout").resolve()
@@ -89,6 +92,16 @@ def main(argv=None):
     results = []
     for name, mode, lam in map(parse_row, a.rows):
         run = out / "runs" / name
+        settings = {"steps": a.steps, "batch_size": a.batch_size, "lr": a.lr, "seed": a.seed,
+                    "max_frames": a.max_frames, "train_root": str(train_root), "heldout_root": str(held_root)}
+        done = out / "diag" / name / "diagnostics.json"
+        if not a.fresh and done.is_file():
+            kept = json.loads(done.read_text())
+            if kept.get("settings") == settings:
+                print(f"{name}: finished with these settings, kept ({done})", flush=True)
+                results.append(kept)
+                continue
+            print(f"{name}: {done} was measured with {kept.get('settings')}: measuring again", flush=True)
         shutil.rmtree(run, ignore_errors=True)
         extra = ["--policy.scheduler_decay_lr=1e-5"]
         if mode != "none":
@@ -103,8 +116,8 @@ def main(argv=None):
         rep = diagnose(tr["checkpoint"], held_root, out_dir=out / "diag" / name, max_frames=a.max_frames,
                        seed=a.seed)
         rep.update(name=name, steps=a.steps, commit=commit, train_s=tr["train_s"], diag_s=time.perf_counter() - t,
-                   grad_share=grad_share(tr["log"]))
-        (out / "diag" / name / "diagnostics.json").write_text(json.dumps(rep, indent=1))
+                   grad_share=grad_share(tr["log"]), settings=settings)
+        done.write_text(json.dumps(rep, indent=1))
         results.append(rep)
         print(name, {k: rep[k] for k in ("commit", "train_s", "diag_s", "grad_share")}, flush=True)
     text = (f"Tiny rows, {a.steps} steps x batch {a.batch_size}, lr {a.lr}, seed {a.seed}, on {train_root}; "

@@ -8,7 +8,9 @@ tiny models; reports success with a 95 % Wilson interval and the offline action 
     python examples/so101_experiment.py --train-episodes 20 --steps 80 --eval-episodes 10   # ~40 min on 2 CPU cores (3 rows)
     python examples/so101_experiment.py --models 'pi05 (none)' 'pi05+MEM 3x8 (t-16, t-8, t)' 'TemporalFlow (queries)'
 
-Writes outputs/so101_experiment/report.md (the markdown table, also printed) and results.json.
+Writes outputs/so101_experiment/report.md (the markdown table, also printed) and results.json. A run that was
+stopped goes on with --resume: the labelled datasets are kept, and each row whose runs/<row>/row.json was measured
+with the same settings is read back instead of trained again (a row killed mid-training starts again).
 """
 
 from __future__ import annotations
@@ -38,6 +40,13 @@ def run_name(mode: str, memory) -> str:
     return mode if memory is None else f"mem{memory[0]}x{memory[1]}"
 
 
+def row_settings(a, name: str) -> dict:
+    """What a finished row was measured with: --resume reads it back only when all of this matches."""
+    return {"model": name, "steps": a.steps, "batch_size": a.batch_size, "lr": a.lr, "seed": a.seed,
+            "eval_episodes": a.eval_episodes, "episode_length": a.episode_length, "eval_seed": a.eval_seed,
+            "spawn_jitter": a.spawn_jitter}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=Path("outputs/so101_experiment"))
@@ -52,10 +61,13 @@ def main(argv=None):
     p.add_argument("--eval-seed", type=int, default=100_000)
     p.add_argument("--models", nargs="*", default=list(MODELS), choices=list(MODELS))
     p.add_argument("--reuse-data", action="store_true", help="keep recorded/labelled datasets from a previous run")
+    p.add_argument("--resume", action="store_true",
+                   help="go on with a stopped run: --reuse-data, and rows finished with the same settings are kept")
     p.add_argument("--spawn-jitter", type=float, default=None,
                    help="scene difficulty: block and goal within this many metres of the fixed scene (0: fixed) for "
                         "the demos and lerobot-eval; default: anywhere in the package's sampling box")
     a = p.parse_args(argv)
+    a.reuse_data = a.reuse_data or a.resume
     out = a.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
     announce_video_backend()
@@ -81,7 +93,17 @@ def main(argv=None):
     for name in a.models:
         mode, memory = MODELS[name]
         run = out / "runs" / run_name(mode, memory)
+        done = run / "row.json"
+        if a.resume and done.is_file():
+            kept = json.loads(done.read_text())
+            if kept.get("settings") == row_settings(a, name):
+                print(f"{name}: finished with these settings, kept ({done})", flush=True)
+                rows.append(kept)
+                continue
+            print(f"{name}: {done} was measured with {kept.get('settings')}, not {row_settings(a, name)}: "
+                  "measuring again", flush=True)
         shutil.rmtree(run, ignore_errors=True)
+        shutil.rmtree(out / "eval" / run_name(mode, memory), ignore_errors=True)
         tr = train(train_root, run, history_mode=mode, memory=memory, steps=a.steps, batch_size=a.batch_size,
                    seed=a.seed, lr=a.lr, extra=["--policy.scheduler_decay_lr=1e-5"])
         loss = offline_action_loss(tr["checkpoint"], held_root, seed=a.seed)
@@ -89,7 +111,9 @@ def main(argv=None):
                       seed=a.eval_seed, episode_length=a.episode_length, spawn_jitter=a.spawn_jitter)
         last = tr["losses"][-1] if tr["losses"] else {}
         rows.append({"model": name, "history_mode": mode, "memory": memory, **ev, "heldout_action_loss": loss,
-                     "train_loss_last": last.get("loss"), "train_s": tr["train_s"], "checkpoint": tr["checkpoint"]})
+                     "train_loss_last": last.get("loss"), "train_s": tr["train_s"], "checkpoint": tr["checkpoint"],
+                     "settings": row_settings(a, name)})
+        done.write_text(json.dumps(rows[-1], indent=1, default=str))  # written last: a killed row has none
         print(rows[-1])
         (out / "results.json").write_text(json.dumps({"args": vars(a) | {"out": str(out)}, "recording": rec,
                                                       "rows": rows}, indent=1, default=str))

@@ -231,3 +231,39 @@ def test_experiment_refuses_reused_demos_of_another_scene_distribution(tmp_path,
     assert res.stderr.strip().splitlines()[-1] == (
         f"--reuse-data: {root} was recorded with spawn_jitter=None ({RECORDING_META}), but this run evaluates "
         "--spawn-jitter 0.01"), res.stderr
+
+
+def test_experiment_resume_keeps_a_row_finished_with_the_same_settings(tmp_path, so101_recording):
+    """examples/so101_experiment.py --resume: the labelled data stays, and a row whose row.json carries this run's
+    settings is read back into the report without training; other settings would train it again."""
+    import argparse
+    import json
+    import shutil
+    import subprocess
+    import sys
+
+    exp = tmp_path / "exp"
+    for name in ("so101_train", "so101_heldout"):
+        root = exp / "data" / name
+        shutil.copytree(so101_recording[0], root)
+        (root / "temporal_flow").mkdir()
+        (root / "temporal_flow" / "manifest.json").write_text("{}")
+    script = Path(__file__).resolve().parents[2] / "examples" / "so101_experiment.py"
+    sys.path.insert(0, str(script.parent))
+    try:
+        import so101_experiment
+    finally:
+        sys.path.remove(str(script.parent))
+    argv = ["--out", str(exp), "--resume", "--models", "pi05 (none)", "--steps", "7", "--eval-episodes", "3"]
+    settings = so101_experiment.row_settings(
+        argparse.Namespace(steps=7, batch_size=8, lr=5e-4, seed=0, eval_episodes=3, episode_length=100,
+                           eval_seed=100_000, spawn_jitter=None), "pi05 (none)")
+    row = {"model": "pi05 (none)", "successes": 1, "n": 3, "success_rate": 1 / 3, "wilson95": [0.06, 0.79],
+           "heldout_action_loss": 0.1234, "train_loss_last": 0.5, "train_s": 12.0, "settings": settings}
+    (exp / "runs" / "none").mkdir(parents=True)
+    (exp / "runs" / "none" / "row.json").write_text(json.dumps(row))
+    res = subprocess.run([sys.executable, str(script), *argv], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, (res.stdout + res.stderr)[-3000:]
+    assert "pi05 (none): finished with these settings, kept" in res.stdout
+    assert not (exp / "runs" / "none" / "checkpoints").exists()  # nothing was trained
+    assert "| pi05 (none) | 1/3 (33 %) | [6, 79] % | 0.1234 |" in (exp / "report.md").read_text()

@@ -29,3 +29,10 @@ def test_so101_diagnostics_trains_diagnoses_and_reports_grad_share(tiny_dataset,
     assert set(rep["grad_share"]) == {"grad_share_temp_queries", "grad_share_temp_vlm"}
     report = (out / "report.md").read_text()
     assert "| queries_l1 |" in report and (out / "diag" / "queries_l1" / "flow_fields.png").is_file()
+    # run again: the finished row is read back, not trained (a stopped table goes on where it was)
+    trained = (out / "runs" / "queries_l1.train.log").stat().st_mtime_ns
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path)
+    assert again.returncode == 0, (again.stdout + again.stderr)[-4000:]
+    assert "queries_l1: finished with these settings, kept" in again.stdout
+    assert (out / "runs" / "queries_l1.train.log").stat().st_mtime_ns == trained
+    assert (out / "report.md").read_text() == report
