@@ -20,7 +20,7 @@ class LabelParams:
     max_residual_m: float = 0.005  # 3-D residual of the nearest-pixel correspondence
     min_coverage: float = 0.1  # M(k) = 1[c(k) >= 0.1]
     patch: int = PATCH_SIZE
-    cull: bool = True  # back-face culling: identical output on closed meshes, ~25% faster
+    cull: bool = True  # back-face culling: identical output on closed meshes, and fewer triangles to raster
 
     def __post_init__(self):
         if not self.max_residual_m > 0:

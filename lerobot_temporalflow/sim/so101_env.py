@@ -111,8 +111,8 @@ class RobotSegmenter:
 
     ``m``: the pick scene (the package's own meshes for the simulator's reference, ``reference_scene_model()``, or
     ``render_twin_model()``). Its MSAA is turned off (it blends segmentation colours at edges into ids of no geom)
-    and its offscreen buffer sized. One renderer serves every call: creating one (an EGL context) costs ~1 s here
-    against ~20 ms per segmentation, and a recorder segments every frame.
+    and its offscreen buffer sized. One renderer serves every call: creating one (an EGL context) costs far more than
+    a segmentation, and a recorder segments every frame.
     """
 
     def __init__(self, m, height: int, width: int | None = None):

@@ -16,8 +16,8 @@ instead of all values: nobody reads them (the padding columns are masked for eve
 
 Inside a block every row reads the same columns by group, so what the additive mask still has to say there is which
 columns are padding: with a plan the policy passes ``key_padding_mask`` (B, 1, 1, Tk) instead of the (B, 1, Tq, Tk)
-layout mask, and the (Tq, Tk) matrix is never built (A/B in one run, 2-core CPU, one thread: a temporalflow training
-step 3.7 % faster at tiny, 7.2 % at small). The only rows this changes are padded ones, which then read their
+layout mask, and the (Tq, Tk) matrix is never built (benchmarks/train_step.py times both masks in one run; the figures
+are in docs/results.md, "Training step"). The only rows this changes are padded ones, which then read their
 block's real keys: still read by nobody.
 
 The plan is passed explicitly: to the joint training layer as pi05's ``attention_fn`` (``joint_attention``), to the
