@@ -108,7 +108,7 @@ def test_lerobot_fallback_warning_becomes_one_line(fresh, monkeypatch, caplog):
 def test_so101_recorder_and_runs_use_the_chosen_backend(fresh, monkeypatch, tmp_path):
     import lerobot.datasets.lerobot_dataset as lrd
 
-    from lerobot_temporalflow.sim import so101_runs
+    from lerobot_temporalflow.experiments import so101_runs
     from lerobot_temporalflow.sim.so101 import record_so101_dataset
 
     def lerobot_default():

@@ -380,14 +380,23 @@ def test_loopback_every_chunk_equals_the_local_chunk_for_its_tick(server, refere
     records = record_requests(engine)
     stall, current = {}, {"tick": -1}
 
-    def stall_server():  # once a chunk is in flight after tick 36, stop the server for 1 s; the robot keeps ticking
+    def stall_server():  # once a chunk is in flight after tick 36, stop the server; the robot keeps ticking
         while current["tick"] < 36 or engine.runtime.pending is None:
             if current["tick"] >= len(frames) - 20:
                 return
             time.sleep(0.002)
         os.kill(server.proc.pid, signal.SIGSTOP)
         stall["start"] = current["tick"]
-        time.sleep(1.0)
+        # Stopped for 1 s and at least 9 ticks (a loaded machine ticks slower): with more than min(offsets) ticks in
+        # the stall, the next request (within max(offsets) ticks of its end) reads a frame ticked during it. Not much
+        # longer: the next request's RTC delay, estimated from this latency, must stay within the chunk.
+        stopped = time.monotonic()
+
+        def stalled_enough() -> bool:
+            return time.monotonic() - stopped >= 1.0 and current["tick"] >= stall["start"] + min(offsets) + 1
+
+        while not stalled_enough() and time.monotonic() - stopped < 20 and current["tick"] < len(frames) - 1:
+            time.sleep(0.01)
         os.kill(server.proc.pid, signal.SIGCONT)
         stall["end"] = current["tick"]
 
