@@ -188,7 +188,9 @@ def measure(checkpoint: Path, heldout: Path, train: Path | None = None, seed: in
     policy, pre, ds, _, _ = load(checkpoint, heldout)
     cfg = policy.config
     policy.config.flow_loss_weight = 0.0
-    flags = np.asarray(ds.hf_dataset.with_format("numpy")["labels.ambiguous"]).reshape(-1).astype(bool)
+    frames = ds.hf_dataset.with_format("numpy")
+    flags = np.asarray(frames["labels.ambiguous"]).reshape(-1).astype(bool)
+    episodes = np.asarray(frames["episode_index"]).reshape(-1)
     err, fm, targets, valids, noises, times = [], [], [], [], [], []
     shape = (cfg.chunk_size, cfg.max_action_dim)
     collate = torch.utils.data.default_collate
@@ -225,7 +227,22 @@ def measure(checkpoint: Path, heldout: Path, train: Path | None = None, seed: in
 
     return {"ambiguous": split(flags), "other": split(~flags), "radians": proof, "history_mode": cfg.history_mode,
             "flow_loss_weight": cfg.flow_loss_weight, "tokenizer_max_length": cfg.tokenizer_max_length,
-            "per_frame": {"flow_matching_loss": fm.tolist(), "flow_matching_bound": fm_bound.tolist()}}
+            "per_frame": {"flow_matching_loss": fm.tolist(), "flow_matching_bound": fm_bound.tolist(),
+                          "ambiguous": flags.tolist(), "episode": episodes.tolist()}}
+
+
+def bound_excess(heldout: dict) -> tuple[float, float] | None:
+    """The flow-matching loss minus its single-frame bound on the ambiguous frames, paired frame by frame, with a
+    95 % t interval across the held-out episodes (frames of one episode are not independent). None for a result
+    measured before the per-frame flags were kept."""
+    per = heldout["per_frame"]
+    if "ambiguous" not in per:
+        return None
+    diff = np.asarray(per["flow_matching_loss"]) - np.asarray(per["flow_matching_bound"])
+    flags, episodes = np.asarray(per["ambiguous"], bool), np.asarray(per["episode"])
+    per_episode = np.array([diff[flags & (episodes == e)].mean() for e in np.unique(episodes[flags])])
+    half = T95.get(len(per_episode) - 1, 1.96) * per_episode.std(ddof=1) / math.sqrt(len(per_episode))
+    return float(per_episode.mean()), float(half)
 
 
 # ------------------------------------------------------------------------------------------------ table
@@ -251,7 +268,7 @@ def table(root: Path, results: Path | None = None) -> str:
     if results is not None and Path(results).is_dir():  # kept results of other machines / sessions
         for p in sorted(Path(results).glob("*_seed*.json")):
             d = json.loads(p.read_text())
-            found.setdefault((d["row"], d["seed"]), d)
+            found[(d["row"], d["seed"])] = d  # the kept record wins over a local copy of the same run
     done = list(found.values())
     if not done:
         return "no row-seed has finished yet"
@@ -263,9 +280,10 @@ def table(root: Path, results: Path | None = None) -> str:
         f"{amb['flow_matching_bound']:.4f} (the Bayes-optimal single-frame velocity), squared chunk error "
         f"{amb['mse_bound']:.4f} for the best point prediction, {2 * amb['mse_bound']:.4f} for a perfect single-frame "
         "sampler; on the other frames all three are 0.", "",
-        "| row | seeds | FM loss, ambiguous | per seed (below the bound) | FM loss, other | sampled chunk error, "
-        "ambiguous | removed | swapped | other episode | EPE t-8 / zero px | success (Wilson 95 %) | train min |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| row | seeds | FM loss, ambiguous | per seed (below the bound) | minus the bound, per seed (95 % across "
+        "episodes) | FM loss, other | sampled chunk error, ambiguous | removed | swapped | other episode | "
+        "EPE t-8 / zero px | success (Wilson 95 %) | train min |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in ROWS:
         rs = [d for d in done if d["row"] == row]
@@ -277,11 +295,14 @@ def table(root: Path, results: Path | None = None) -> str:
         lo, hi = wilson_interval(k, n)
         epe_s = (f"{np.mean([e[next(iter(e))]['model'] for e in epe]):.1f} / "
                  f"{np.mean([e[next(iter(e))]['zero'] for e in epe]):.1f}") if epe else "–"
-        amb_fm = [r["heldout"]["ambiguous"]["flow_matching_loss"] for r in sorted(rs, key=lambda r: r["seed"])]
+        rs = sorted(rs, key=lambda r: r["seed"])
+        amb_fm = [r["heldout"]["ambiguous"]["flow_matching_loss"] for r in rs]
         below = sum(v < amb["flow_matching_bound"] for v in amb_fm)
+        excess = [bound_excess(r["heldout"]) for r in rs]
+        excess_s = " / ".join("–" if e is None else f"{e[0]:+.4f} ± {e[1]:.4f}" for e in excess)
         lines.append(
             f"| {row} | {len(rs)} | {interval(amb_fm)} | "
-            f"{' / '.join(f'{v:.4f}' for v in amb_fm)} ({below}/{len(rs)}) | "
+            f"{' / '.join(f'{v:.4f}' for v in amb_fm)} ({below}/{len(rs)}) | {excess_s} | "
             f"{interval([r['heldout']['other']['flow_matching_loss'] for r in rs])} | "
             f"{interval([r['heldout']['ambiguous']['sampled_error'] for r in rs])} | {diag('removed')} | "
             f"{diag('swapped')} | {diag('other_episode')} | {epe_s} | {k}/{n} [{lo:.2f}, {hi:.2f}] | "

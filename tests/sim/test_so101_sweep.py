@@ -178,6 +178,8 @@ def test_experiment_runs_every_stage_and_resumes_a_killed_training(tmp_path):
     done = json.loads((run / "done.json").read_text())
     assert set(done["diagnose"]) == {"removed", "swapped", "other_episode"} and done["eval"]["n"] == 1
     assert done["heldout"]["ambiguous"]["frames"] == 152 and done["heldout"]["tokenizer_max_length"] >= 80
+    per_frame = done["heldout"]["per_frame"]
+    assert sum(per_frame["ambiguous"]) == 152 and len(set(per_frame["episode"])) == 2  # kept for the paired column
     # a training killed after its step-2 checkpoint: the rerun resumes it with lerobot-train --resume and finishes
     ckpts = run / "train" / "checkpoints"
     (ckpts / "last").unlink()
@@ -230,3 +232,23 @@ def test_flow_matching_bound_is_the_bayes_velocity_loss_of_a_twin_group():
     assert np.all(near_zero < 1e-6)
     alone = so101_sweep.flow_matching_bound(targets, noise, np.full(5, 0.5), valid, [])
     assert np.array_equal(alone, np.zeros(5))
+
+
+def test_bound_excess_is_paired_per_frame_with_an_interval_across_episodes():
+    """The table's "minus the bound" column: loss - bound on the ambiguous frames, averaged per episode, with a t
+    interval over the episodes; the unambiguous frames do not enter."""
+    sys.path.insert(0, str(REPO / "examples"))
+    try:
+        import so101_sweep_experiment as exp
+    finally:
+        sys.path.remove(str(REPO / "examples"))
+    loss = np.array([0.5, 0.3, 9.0, 0.4, 0.2, 0.6, 9.0])
+    bound = np.array([0.1, 0.1, 0.0, 0.1, 0.1, 0.1, 0.0])
+    flags = [True, True, False, True, True, True, False]
+    episode = [0, 0, 0, 1, 1, 2, 2]  # per-episode differences: 0.3, 0.2, 0.5
+    mean, half = exp.bound_excess({"per_frame": {"flow_matching_loss": loss.tolist(),
+                                                 "flow_matching_bound": bound.tolist(),
+                                                 "ambiguous": flags, "episode": episode}})
+    assert mean == pytest.approx(1 / 3)
+    assert half == pytest.approx(exp.T95[2] * np.std([0.3, 0.2, 0.5], ddof=1) / np.sqrt(3))
+    assert exp.bound_excess({"per_frame": {"flow_matching_loss": [0.1], "flow_matching_bound": [0.0]}}) is None
