@@ -92,7 +92,7 @@ class TemporalFlowPytorch(PI05Pytorch):
         vlm_width = self.paligemma_with_expert.paligemma.config.text_config.hidden_size
         # Lives inside self.model so LeRobot's "model." key prefixing keeps it (notes: strict-load trap).
         self.temporal = TemporalPathway(config, vlm_width) if config.uses_history else None
-        self._layouts: dict[tuple, TokenLayout] = {}  # host layouts by shape (see prefix_layout)
+        self._layouts: dict[tuple, TokenLayout] = {}  # root host layouts by shape (see _layout)
 
     # Prefix --------------------------------------------------------------------------------------------------
     def embed_history_frame(self, frame: Tensor) -> Tensor:
@@ -144,6 +144,13 @@ class TemporalFlowPytorch(PI05Pytorch):
         return self._layout(("std", n_images, std_len), lambda: TokenLayout.of(
             [TokenGroup.IMAGE] * n_images + [TokenGroup.LANGUAGE] * (std_len - n_images)))
 
+    def _layout(self, key: tuple, make) -> TokenLayout:
+        # The root layouts, by shape (layouts built from them are kept on them: TokenLayout.derived), so their
+        # device tensors and block plans are made once.
+        if key not in self._layouts:
+            self._layouts[key] = make()
+        return self._layouts[key]
+
     def temporal_layout(self) -> TokenLayout:
         """The appended block in prefix order: each history frame's N patches, then the queries (eq. prefix)."""
         if self.temporal is None:
@@ -154,14 +161,7 @@ class TemporalFlowPytorch(PI05Pytorch):
     def prefix_layout(self, images, std_len: int) -> TokenLayout:
         """[P_std; appended block] of the full prefix pass."""
         std = self.std_layout(images, std_len)
-        return self._layout(("prefix", std.groups.count(int(TokenGroup.IMAGE)), std_len),
-                            lambda: std + self.temporal_layout())
-
-    def _layout(self, key: tuple, make) -> TokenLayout:
-        # A layout depends on shapes only: one object per shape, so its device tensors and block plans are made once.
-        if key not in self._layouts:
-            self._layouts[key] = make()
-        return self._layouts[key]
+        return std.derived("full prefix", lambda: std + self.temporal_layout())
 
     @property
     def std_prefix_len(self) -> int:
@@ -209,8 +209,8 @@ class TemporalFlowPytorch(PI05Pytorch):
                         suffix_len: int) -> tuple[TokenLayout, Tensor]:
         """Layout and pad masks (B, T) of prefix + action suffix."""
         bsize = prefix_pad_masks.shape[0]
-        layout = self._layout(("sequence", prefix_layout.groups, suffix_len),
-                              lambda: prefix_layout + TokenLayout.of([TokenGroup.ACTION] * suffix_len))
+        layout = prefix_layout.derived(("with actions", suffix_len),
+                                       lambda: prefix_layout + TokenLayout.of([TokenGroup.ACTION] * suffix_len))
         pad = torch.cat([prefix_pad_masks, prefix_pad_masks.new_ones(bsize, suffix_len)], dim=1)
         return layout, pad
 
@@ -390,8 +390,8 @@ class TemporalFlowPytorch(PI05Pytorch):
             row_pads = torch.cat([std_pads, std_pads.new_ones(bsize, n_queries)], dim=1)
         if self._backbone_dtype() == torch.bfloat16:
             row_embs = row_embs.to(torch.bfloat16)
-        row_groups = self._layout(("cached rows", std_layout.groups), lambda: std_layout + temporal[n_hist_tokens:])
-        col_groups = self._layout(("cached cols", std_layout.groups), lambda: temporal[:n_hist_tokens] + row_groups)
+        row_groups = std_layout.derived("cached rows", lambda: std_layout + temporal[n_hist_tokens:])
+        col_groups = std_layout.derived("cached cols", lambda: temporal[:n_hist_tokens] + row_groups)
         col_pads = torch.cat([std_pads.new_ones(bsize, n_hist_tokens), row_pads], dim=1)
         position_ids = self.position_ids(std_pads, range(n_hist_tokens, n_hist_tokens + n_queries))
         # per layer: (B, H_kv, N, D) per frame -> (B, H_kv, H*N, D) in prefix order
@@ -463,20 +463,26 @@ class TemporalFlowPytorch(PI05Pytorch):
         makes each step's cache pi0.5's plus the two queries. multi_frame (actions read the history) keeps all.
         Returns (cache, pad masks, layout) over the kept columns, in their order. Which columns is decided on the host.
         """
-        readable = rule_matrix(self.config.history_mode)[int(TokenGroup.ACTION)].tolist()  # (G,) on the host
-        kept = [i for i, g in enumerate(prefix_groups.groups) if readable[g]]
+        mode = self.config.history_mode
+
+        def readable_columns() -> tuple[int, ...]:
+            readable = rule_matrix(mode)[int(TokenGroup.ACTION)].tolist()  # (G,) on the host
+            return tuple(i for i, g in enumerate(prefix_groups.groups) if readable[g])
+
+        kept = prefix_groups.derived(("action readable", mode), readable_columns)
         if len(kept) == len(prefix_groups):
             return past_key_values, prefix_pad_masks, prefix_groups
         first, last = kept[0], kept[-1] + 1
         contiguous = last - first == len(kept)  # the cached pass's [V15; V8; P_std; q8; q15]: a slice
-        index = slice(first, last) if contiguous else torch.tensor(kept, device=prefix_pad_masks.device)
+        index = slice(first, last) if contiguous else prefix_groups.device_tensor(
+            ("action readable", mode), prefix_pad_masks.device, lambda: torch.tensor(kept))
 
         def cut(x: Tensor) -> Tensor:  # (B, H_kv, P, D) -> (B, H_kv, kept, D)
             return x[:, :, index] if contiguous else x.index_select(2, index)
 
         cache = DynamicCache(tuple((cut(k), cut(v), sliding) for k, v, sliding in past_key_values))
-        layout = self._layout(("action readable", prefix_groups.groups),
-                              lambda: TokenLayout(tuple(prefix_groups.groups[i] for i in kept)))
+        layout = prefix_groups.derived(("action readable layout", mode),
+                                       lambda: TokenLayout(tuple(prefix_groups.groups[i] for i in kept)))
         return cache, prefix_pad_masks[:, index], layout
 
     def denoise_step(self, prefix_pad_masks, past_key_values, x_t, timestep, *, prefix_groups):

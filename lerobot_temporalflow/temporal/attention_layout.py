@@ -98,12 +98,13 @@ class TokenLayout:
 
     A layout depends on the cameras, the prompt budget and the mode only, never on values, so everything derived from
     it (the block plan, P_std's length, a frame's positions, the action-readable columns) is computed here on the host:
-    nothing is read back from the device in a training or denoising step. ``ids(device)`` is the (T,) long tensor the
-    mask builders index, made once per device.
+    nothing is read back from the device in a training or denoising step. Whatever is derived from a layout (its
+    device tensors, a group's positions, the layouts built from it) is made once and kept on it (``derived``), so a
+    step that meets the same layout again only looks it up.
     """
 
     groups: tuple[int, ...]
-    _tensors: dict = field(default_factory=dict, compare=False, hash=False, repr=False)
+    _derived: dict = field(default_factory=dict, compare=False, hash=False, repr=False)
 
     @classmethod
     def of(cls, groups) -> TokenLayout:
@@ -121,31 +122,39 @@ class TokenLayout:
     def __getitem__(self, index: slice) -> TokenLayout:
         return TokenLayout(self.groups[index])
 
-    def _tensor(self, key: str, device, make) -> Tensor:
-        device = torch.device(device)
-        if (key, device) not in self._tensors:
+    def derived(self, key, make):
+        """``make()``, computed from this layout alone, made on the first call with ``key`` and kept."""
+        if key not in self._derived:
+            self._derived[key] = make()
+        return self._derived[key]
+
+    def device_tensor(self, key, device, make) -> Tensor:
+        """The host tensor ``make()`` on ``device``, made once per (key, device)."""
+        def on_device() -> Tensor:
             # A tensor made under torch.inference_mode (lerobot-eval) could not be saved for a later training
             # backward: make it as an ordinary tensor.
             with torch.inference_mode(False):
-                self._tensors[(key, device)] = make().to(device)
-        return self._tensors[(key, device)]
+                return make().to(device)
+
+        return self.derived((key, torch.device(device)), on_device)
 
     def ids(self, device) -> Tensor:
         """(T,) long group ids on ``device``."""
-        return self._tensor("ids", device, lambda: torch.tensor(self.groups, dtype=torch.long))
+        return self.device_tensor("ids", device, lambda: torch.tensor(self.groups, dtype=torch.long))
 
     def is_std(self, device) -> Tensor:
         """(T,) bool: P_std positions (V0 of every camera and L, pi05's own prefix)."""
-        return self._tensor("std", device, lambda: torch.tensor([g in _STD_IDS for g in self.groups]))
+        return self.device_tensor("std", device, lambda: torch.tensor([g in _STD_IDS for g in self.groups]))
 
     @functools.cached_property
     def std_len(self) -> int:
         """Number of P_std positions, wherever they sit (the cached replan has the history columns first)."""
         return sum(g in _STD_IDS for g in self.groups)
 
-    def positions(self, group: TokenGroup) -> list[int]:
+    def positions(self, group: TokenGroup) -> tuple[int, ...]:
         """Indices of ``group``'s positions, in order."""
-        return [i for i, g in enumerate(self.groups) if g == int(group)]
+        return self.derived(("positions", int(group)),
+                            lambda: tuple(i for i, g in enumerate(self.groups) if g == int(group)))
 
     def names(self) -> list[str]:
         return [GROUP_NAMES[TokenGroup(g)] for g in self.groups]

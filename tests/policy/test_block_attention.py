@@ -123,7 +123,7 @@ def test_a_layout_is_planned_on_the_host_never_from_a_device_tensor():
     with pytest.raises(TypeError, match="host group ids"):
         TokenLayout.of(torch.tensor([0, 1]))
     groups = layout("queries")
-    assert groups.std_len == 10 and groups.positions(G.QUERY_8) == [20] and groups.positions(G.HISTORY_8)[0] == 15
+    assert groups.std_len == 10 and groups.positions(G.QUERY_8) == (20,) and groups.positions(G.HISTORY_8)[0] == 15
     assert torch.equal(groups.ids("cpu"), torch.tensor(groups.groups)) and groups.ids("cpu") is groups.ids("cpu")
     assert groups.is_std("cpu").tolist() == [True] * 10 + [False] * 15
 
