@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_temporalflow.diagnostics import diagnose
+from lerobot_temporalflow.experiments.cli_runs import finished_result
 from lerobot_temporalflow.experiments.so101_runs import train
 
 REPO = Path(__file__).resolve().parents[1]
@@ -95,13 +96,9 @@ def main(argv=None):
         settings = {"steps": a.steps, "batch_size": a.batch_size, "lr": a.lr, "seed": a.seed,
                     "max_frames": a.max_frames, "train_root": str(train_root), "heldout_root": str(held_root)}
         done = out / "diag" / name / "diagnostics.json"
-        if not a.fresh and done.is_file():
-            kept = json.loads(done.read_text())
-            if kept.get("settings") == settings:
-                print(f"{name}: finished with these settings, kept ({done})", flush=True)
-                results.append(kept)
-                continue
-            print(f"{name}: {done} was measured with {kept.get('settings')}: measuring again", flush=True)
+        if not a.fresh and (kept := finished_result(done, settings, name)) is not None:
+            results.append(kept)
+            continue
         shutil.rmtree(run, ignore_errors=True)
         extra = ["--policy.scheduler_decay_lr=1e-5"]
         if mode != "none":

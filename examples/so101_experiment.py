@@ -24,6 +24,7 @@ from pathlib import Path
 from lerobot_temporalflow.sim.so101 import (RECORDING_META, label_so101_dataset, record_so101_dataset,
                                             recorded_spawn_jitter)
 from lerobot_temporalflow.sim.so101_env import FPS
+from lerobot_temporalflow.experiments.cli_runs import finished_result
 from lerobot_temporalflow.experiments.so101_runs import evaluate, offline_action_loss, train
 from lerobot_temporalflow.video_backend import announce_video_backend
 
@@ -94,14 +95,9 @@ def main(argv=None):
         mode, memory = MODELS[name]
         run = out / "runs" / run_name(mode, memory)
         done = run / "row.json"
-        if a.resume and done.is_file():
-            kept = json.loads(done.read_text())
-            if kept.get("settings") == row_settings(a, name):
-                print(f"{name}: finished with these settings, kept ({done})", flush=True)
-                rows.append(kept)
-                continue
-            print(f"{name}: {done} was measured with {kept.get('settings')}, not {row_settings(a, name)}: "
-                  "measuring again", flush=True)
+        if a.resume and (kept := finished_result(done, row_settings(a, name), name)) is not None:
+            rows.append(kept)
+            continue
         shutil.rmtree(run, ignore_errors=True)
         shutil.rmtree(out / "eval" / run_name(mode, memory), ignore_errors=True)
         tr = train(train_root, run, history_mode=mode, memory=memory, steps=a.steps, batch_size=a.batch_size,

@@ -4,6 +4,7 @@ the reports print."""
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import re
@@ -95,3 +96,16 @@ def parse_train_losses(log: Path) -> list[dict]:
                 pass
         rows.append(row)
     return rows
+
+
+def finished_result(path: Path, settings: dict, name: str) -> dict | None:
+    """A stopped runner going on: the record at ``path`` when it was measured with exactly ``settings`` (its
+    ``"settings"`` entry), else None, so the caller measures again. Says which, under ``name``."""
+    if not path.is_file():
+        return None
+    kept = json.loads(path.read_text())
+    if kept.get("settings") == settings:
+        print(f"{name}: finished with these settings, kept ({path})", flush=True)
+        return kept
+    print(f"{name}: {path} was measured with {kept.get('settings')}, not {settings}: measuring again", flush=True)
+    return None
