@@ -245,6 +245,53 @@ def bound_excess(heldout: dict) -> tuple[float, float] | None:
     return float(per_episode.mean()), float(half)
 
 
+# Row pairs the table compares frame by frame: the flow term's effect (lambda against 0, the same initialisation per
+# seed, since lambda changes no parameter) and the flow-supervised queries against raw history.
+COMPARISONS = (("queries_l1", "queries_l0"), ("queries_l10", "queries_l0"), ("queries_l1", "multi_frame"))
+
+
+def paired_difference(results_a: list[dict], results_b: list[dict]) -> dict | None:
+    """Row A's flow-matching loss minus row B's on the ambiguous frames, frame by frame (every row is measured with
+    the same noise and time per frame), for each seed both rows have. Per seed: the mean with a 95 % t interval across
+    the held-out episodes; across seeds: the mean of the per-seed means with a 95 % t interval across seeds (the
+    seed is the unit the question is about). None when the rows share no seed with per-frame flags."""
+    by_seed = {r["seed"]: r for r in results_b}
+    per_seed = {}
+    for ra in sorted(results_a, key=lambda r: r["seed"]):
+        rb = by_seed.get(ra["seed"])
+        if rb is None or "ambiguous" not in ra["heldout"]["per_frame"] or \
+                "ambiguous" not in rb["heldout"]["per_frame"]:
+            continue
+        pa, pb = ra["heldout"]["per_frame"], rb["heldout"]["per_frame"]
+        if pa["episode"] != pb["episode"] or pa["ambiguous"] != pb["ambiguous"]:
+            raise ValueError(f"{ra['row']} seed {ra['seed']} and {rb['row']} seed {rb['seed']} were measured on "
+                             "different held-out frames; pair only results of one held-out recording")
+        diff = np.asarray(pa["flow_matching_loss"]) - np.asarray(pb["flow_matching_loss"])
+        flags, episodes = np.asarray(pa["ambiguous"], bool), np.asarray(pa["episode"])
+        per_episode = np.array([diff[flags & (episodes == e)].mean() for e in np.unique(episodes[flags])])
+        half = T95.get(len(per_episode) - 1, 1.96) * per_episode.std(ddof=1) / math.sqrt(len(per_episode))
+        per_seed[ra["seed"]] = (float(per_episode.mean()), float(half))
+    if not per_seed:
+        return None
+    means = np.array([m for m, _ in per_seed.values()])
+    across = (float(means.mean()), float(T95.get(len(means) - 1, 1.96) * means.std(ddof=1) / math.sqrt(len(means)))
+              if len(means) > 1 else None)
+    return {"per_seed": per_seed, "across_seeds": across}
+
+
+def comparison_table(done: list[dict]) -> str:
+    lines = ["| A − B, FM loss on the ambiguous frames | seeds | across seeds (95 %) | per seed (95 % across episodes) |",
+             "|---|---|---|---|"]
+    for a_row, b_row in COMPARISONS:
+        d = paired_difference([r for r in done if r["row"] == a_row], [r for r in done if r["row"] == b_row])
+        if d is None:
+            continue
+        across = "–" if d["across_seeds"] is None else f"{d['across_seeds'][0]:+.4f} ± {d['across_seeds'][1]:.4f}"
+        per = " / ".join(f"{s}: {m:+.4f} ± {h:.4f}" for s, (m, h) in d["per_seed"].items())
+        lines.append(f"| {a_row} − {b_row} | {len(d['per_seed'])} | {across} | {per} |")
+    return "\n".join(lines) if len(lines) > 2 else ""
+
+
 # ------------------------------------------------------------------------------------------------ table
 def interval(values) -> str:
     v = np.asarray(values, float)
@@ -263,15 +310,24 @@ def pct(values) -> str:
 
 
 def table(root: Path, results: Path | None = None) -> str:
-    found = {(d["row"], d["seed"]): d for d in map(lambda p: json.loads(p.read_text()),
-                                                    sorted((root / "runs").glob("*/seed*/done.json")))}
+    found, source = {}, {}
+    paths = sorted((root / "runs").glob("*/seed*/done.json"))
     if results is not None and Path(results).is_dir():  # kept results of other machines / sessions
-        for p in sorted(Path(results).glob("*_seed*.json")):
-            d = json.loads(p.read_text())
-            found[(d["row"], d["seed"])] = d  # the kept record wins over a local copy of the same run
+        paths += sorted(Path(results).glob("*_seed*.json"))  # after the local ones: the kept record wins
+    for p in paths:
+        d = json.loads(p.read_text())
+        found[(d["row"], d["seed"])] = d
+        source[(d["row"], d["seed"])] = p
     done = list(found.values())
     if not done:
         return "no row-seed has finished yet"
+    budgets = {}
+    for key, d in found.items():
+        budgets.setdefault((d["steps"], d["batch_size"]), []).append(source[key])
+    if len(budgets) > 1:  # one table is one budget: rows trained for different steps are not comparable
+        raise ValueError("these results were trained with different budgets; print one --out / --results pair at a "
+                         "time: " + "; ".join(f"{s} steps x batch {b}: {', '.join(str(p) for p in ps[:3])}"
+                                              f"{' …' if len(ps) > 3 else ''}" for (s, b), ps in budgets.items()))
     h = done[0]["heldout"]
     amb, other = h["ambiguous"], h["other"]
     lines = [
@@ -307,6 +363,9 @@ def table(root: Path, results: Path | None = None) -> str:
             f"{interval([r['heldout']['ambiguous']['sampled_error'] for r in rs])} | {diag('removed')} | "
             f"{diag('swapped')} | {diag('other_episode')} | {epe_s} | {k}/{n} [{lo:.2f}, {hi:.2f}] | "
             f"{np.mean([r['seconds']['train_s'] for r in rs]) / 60:.1f} |")
+    compared = comparison_table(done)
+    if compared:
+        lines += ["", "Paired by seed and frame (the same noise and time per frame in every row):", "", compared]
     return "\n".join(lines)
 
 

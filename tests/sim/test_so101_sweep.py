@@ -234,6 +234,74 @@ def test_flow_matching_bound_is_the_bayes_velocity_loss_of_a_twin_group():
     assert np.array_equal(alone, np.zeros(5))
 
 
+def _experiment_module():
+    sys.path.insert(0, str(REPO / "examples"))
+    try:
+        import so101_sweep_experiment as exp
+    finally:
+        sys.path.remove(str(REPO / "examples"))
+    return exp
+
+
+def _kept(row, seed, loss, steps=2000, flags=(True, True, False, True, True, True, False),
+          episode=(0, 0, 0, 1, 1, 2, 2)):
+    """A kept row-seed result with only what the table reads."""
+    n = len(loss)
+    split = {"flow_matching_loss": float(np.mean(loss)), "flow_matching_bound": 0.1, "sampled_error": 0.2,
+             "mse_bound": 0.1, "frames": n}
+    return {"row": row, "seed": seed, "steps": steps, "batch_size": 4, "diagnose": {}, "flow_epe": {},
+            "eval": {"successes": 0, "n": 10}, "seconds": {"train_s": 60.0},
+            "heldout": {"ambiguous": split, "other": split,
+                        "per_frame": {"flow_matching_loss": list(loss), "flow_matching_bound": [0.1] * n,
+                                      "ambiguous": list(flags), "episode": list(episode)}}}
+
+
+def test_paired_difference_pairs_rows_by_seed_and_frame_with_intervals_across_episodes_and_seeds():
+    """The table's comparison of two rows (lambda = 1 against 0): per seed, A - B on the ambiguous frames averaged per
+    held-out episode with a t interval across episodes; across seeds, the mean of those with a t interval across
+    seeds. A seed only one row has does not enter; different held-out frames are refused."""
+    exp = _experiment_module()
+    base = np.array([0.5, 0.3, 9.0, 0.4, 0.2, 0.6, 9.0])
+    a = [_kept("queries_l1", 0, base + [0.1, 0.3, 5.0, 0.2, 0.2, 0.5, -5.0]),  # per episode: 0.2, 0.2, 0.5
+         _kept("queries_l1", 1, base - 0.1),  # -0.1 everywhere
+         _kept("queries_l1", 7, base)]  # no partner
+    b = [_kept("queries_l0", 0, base), _kept("queries_l0", 1, base)]
+    d = exp.paired_difference(a, b)
+    assert list(d["per_seed"]) == [0, 1]
+    mean0, half0 = d["per_seed"][0]
+    assert mean0 == pytest.approx(0.3)
+    assert half0 == pytest.approx(exp.T95[2] * np.std([0.2, 0.2, 0.5], ddof=1) / np.sqrt(3))
+    assert d["per_seed"][1] == pytest.approx((-0.1, 0.0))
+    assert d["across_seeds"] == pytest.approx((0.1, exp.T95[1] * np.std([0.3, -0.1], ddof=1) / np.sqrt(2)))
+    assert exp.paired_difference(a[2:], b) is None
+    other_frames = [_kept("queries_l0", 0, base, episode=(0, 0, 0, 1, 1, 1, 2))]
+    with pytest.raises(ValueError, match="different held-out frames"):
+        exp.paired_difference(a, other_frames)
+
+
+def test_table_prints_the_paired_comparison_and_refuses_to_mix_budgets(tmp_path):
+    """One table is one training budget: kept results at 6000 steps next to local ones at 2000 are an error naming
+    both, not one table whose rows are silently not comparable."""
+    exp = _experiment_module()
+    base = np.array([0.5, 0.3, 9.0, 0.4, 0.2, 0.6, 9.0])
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    for row, seed, loss in [("queries_l1", 0, base - 0.01), ("queries_l0", 0, base), ("queries_l1", 1, base - 0.03),
+                            ("queries_l0", 1, base)]:
+        (kept / f"{row}_seed{seed}.json").write_text(json.dumps(_kept(row, seed, loss.tolist())))
+    text = exp.table(tmp_path / "out", kept)
+    line = next(x for x in text.splitlines() if x.startswith("| queries_l1 − queries_l0 |"))
+    assert line.startswith("| queries_l1 − queries_l0 | 2 | -0.0200 ± 0.1271 | 0: -0.0100 ± 0.0000 / "
+                           "1: -0.0300 ± 0.0000 |")
+    local = tmp_path / "out" / "runs" / "pi05" / "seed0"
+    local.mkdir(parents=True)
+    (local / "done.json").write_text(json.dumps(_kept("pi05", 0, base.tolist(), steps=6000)))
+    with pytest.raises(ValueError, match="different budgets") as refused:
+        exp.table(tmp_path / "out", kept)
+    assert f"6000 steps x batch 4: {local / 'done.json'}" in str(refused.value)
+    assert f"2000 steps x batch 4: {kept / 'queries_l0_seed0.json'}" in str(refused.value)
+
+
 def test_bound_excess_is_paired_per_frame_with_an_interval_across_episodes():
     """The table's "minus the bound" column: loss - bound on the ambiguous frames, averaged per episode, with a t
     interval over the episodes; the unambiguous frames do not enter."""
