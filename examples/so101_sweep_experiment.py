@@ -98,6 +98,16 @@ def train_stage(run: Path, train_root: Path, row: str, seed: int, a) -> Path:
     return last / "pretrained_model"
 
 
+def training_seconds(run: Path) -> float:
+    """Wall time of every lerobot-train attempt of a row-seed, a killed one and its resumptions included: each
+    attempt's log is named by its start (train.<%Y%m%d-%H%M%S>.log, train_stage) and last written when it ended."""
+    total = 0.0
+    for log in sorted(run.glob("train.*.log")):
+        start = time.mktime(time.strptime(log.name.split(".")[1], "%Y%m%d-%H%M%S"))
+        total += max(0.0, log.stat().st_mtime - start)
+    return total
+
+
 def measure_stage(run: Path, ckpt: Path, heldout: Path, a) -> dict:
     out = run / "heldout.json"
     if not out.is_file():
@@ -148,9 +158,8 @@ def row_seed(root: Path, row: str, seed: int, a) -> dict:
                   f"{a.steps} x {a.batch_size}: measuring again", flush=True)
     run.mkdir(parents=True, exist_ok=True)
     times = {}
-    t = time.perf_counter()
     ckpt = train_stage(run, root / "data" / "train", row, seed, a)
-    times["train_s"] = time.perf_counter() - t
+    times["train_s"] = training_seconds(run)  # every attempt: a stop and its resumption count both
     t = time.perf_counter()
     heldout = measure_stage(run, ckpt, root / "data" / "heldout", a)
     diag = diagnose_stage(run, ckpt, root / "data" / "heldout", a)

@@ -205,6 +205,8 @@ def test_experiment_runs_every_stage_and_resumes_a_killed_training(tmp_path):
     # the table command reprints what finished, also on another machine from the kept results alone
     kept = json.loads((tmp_path / "kept" / "queries_l1_seed0.json").read_text())
     assert kept["steps"] == 4 and kept["heldout"]["ambiguous"]["frames"] == 152
+    exp = _experiment_module()
+    assert kept["seconds"]["train_s"] == exp.training_seconds(run)  # both attempts, not the resumption alone
     res = subprocess.run([*cmd[:2], f"--out={tmp_path / 'elsewhere'}", "--table", f"--results={tmp_path / 'kept'}"],
                          env=_env(), capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert "| pi05 | 1 |" in res.stdout and "| queries_l1 | 1 |" in res.stdout, res.stdout + res.stderr
@@ -302,14 +304,26 @@ def test_table_prints_the_paired_comparison_and_refuses_to_mix_budgets(tmp_path)
     assert f"2000 steps x batch 4: {kept / 'queries_l0_seed0.json'}" in str(refused.value)
 
 
+def test_training_seconds_adds_every_attempt_of_a_resumed_training(tmp_path):
+    """The table's "train min" of a training stopped and resumed is both attempts' wall time: each attempt's log is
+    named by its start and last written at its end."""
+    import time
+
+    exp = _experiment_module()
+    for name, minutes in (("train.20261220-034029.log", 63), ("train.20261220-050159.log", 15)):
+        log = tmp_path / name
+        log.write_text("Training: ...")
+        start = time.mktime(time.strptime(name.split(".")[1], "%Y%m%d-%H%M%S"))
+        os.utime(log, (start + 60 * minutes, start + 60 * minutes))
+    (tmp_path / "heldout.log").write_text("not a training")
+    assert exp.training_seconds(tmp_path) == pytest.approx(60 * (63 + 15))
+    assert exp.training_seconds(tmp_path / "nothing") == 0.0
+
+
 def test_bound_excess_is_paired_per_frame_with_an_interval_across_episodes():
     """The table's "minus the bound" column: loss - bound on the ambiguous frames, averaged per episode, with a t
     interval over the episodes; the unambiguous frames do not enter."""
-    sys.path.insert(0, str(REPO / "examples"))
-    try:
-        import so101_sweep_experiment as exp
-    finally:
-        sys.path.remove(str(REPO / "examples"))
+    exp = _experiment_module()
     loss = np.array([0.5, 0.3, 9.0, 0.4, 0.2, 0.6, 9.0])
     bound = np.array([0.1, 0.1, 0.0, 0.1, 0.1, 0.1, 0.0])
     flags = [True, True, False, True, True, True, False]
