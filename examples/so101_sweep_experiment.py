@@ -283,8 +283,9 @@ def paired_difference(results_a: list[dict], results_b: list[dict]) -> dict | No
     if not per_seed:
         return None
     means = np.array([m for m, _ in per_seed.values()])
-    across = (float(means.mean()), float(T95.get(len(means) - 1, 1.96) * means.std(ddof=1) / math.sqrt(len(means)))
-              if len(means) > 1 else None)
+    across = None  # one seed has no spread across seeds
+    if len(means) > 1:
+        across = (float(means.mean()), float(T95.get(len(means) - 1, 1.96) * means.std(ddof=1) / math.sqrt(len(means))))
     return {"per_seed": per_seed, "across_seeds": across}
 
 

@@ -276,6 +276,8 @@ def test_paired_difference_pairs_rows_by_seed_and_frame_with_intervals_across_ep
     assert d["per_seed"][1] == pytest.approx((-0.1, 0.0))
     assert d["across_seeds"] == pytest.approx((0.1, exp.T95[1] * np.std([0.3, -0.1], ddof=1) / np.sqrt(2)))
     assert exp.paired_difference(a[2:], b) is None
+    one = exp.paired_difference(a[:1], b)  # one seed: its own interval, none across seeds
+    assert one["per_seed"][0] == pytest.approx((mean0, half0)) and one["across_seeds"] is None
     other_frames = [_kept("queries_l0", 0, base, episode=(0, 0, 0, 1, 1, 1, 2))]
     with pytest.raises(ValueError, match="different held-out frames"):
         exp.paired_difference(a, other_frames)
@@ -291,10 +293,12 @@ def test_table_prints_the_paired_comparison_and_refuses_to_mix_budgets(tmp_path)
     for row, seed, loss in [("queries_l1", 0, base - 0.01), ("queries_l0", 0, base), ("queries_l1", 1, base - 0.03),
                             ("queries_l0", 1, base)]:
         (kept / f"{row}_seed{seed}.json").write_text(json.dumps(_kept(row, seed, loss.tolist())))
+    (kept / "queries_l10_seed1.json").write_text(json.dumps(_kept("queries_l10", 1, (base + 0.02).tolist())))
     text = exp.table(tmp_path / "out", kept)
     line = next(x for x in text.splitlines() if x.startswith("| queries_l1 − queries_l0 |"))
     assert line.startswith("| queries_l1 − queries_l0 | 2 | -0.0200 ± 0.1271 | 0: -0.0100 ± 0.0000 / "
                            "1: -0.0300 ± 0.0000 |")
+    assert "| queries_l10 − queries_l0 | 1 | – | 1: +0.0200 ± 0.0000 |" in text  # one seed: no spread across seeds
     local = tmp_path / "out" / "runs" / "pi05" / "seed0"
     local.mkdir(parents=True)
     (local / "done.json").write_text(json.dumps(_kept("pi05", 0, base.tolist(), steps=6000)))
