@@ -62,8 +62,8 @@ def table(rows: list[dict]) -> str:
     for r in rows:
         c = r["loss"]["correct"]
         g = r.get("grad_share", {})
-        share = (f"{g.get('grad_share_temp_queries', float('nan')):.3f} / {g.get('grad_share_temp_vlm', float('nan')):.3f}"
-                 if g else "")
+        share = (f"{g['grad_share_temp_queries']:.3f} / {g.get('grad_share_temp_vlm', float('nan')):.3f}"
+                 if "grad_share_temp_queries" in g else "")  # the flow term's share; no queries, no flow term
         e8 = f"{epe(r, 8, 'epe_px')} ({epe(r, 8, 'zero_flow_epe_px')} / {epe(r, 8, 'mean_flow_epe_px')})"
         e15 = f"{epe(r, 15, 'epe_px')} ({epe(r, 15, 'zero_flow_epe_px')} / {epe(r, 15, 'mean_flow_epe_px')})"
         lines.append(f"| {r['name']} | {c['mean']:.4f} ± {c['ci95']:.4f} | {rel(r, 'removed')} | {rel(r, 'swapped')} | "

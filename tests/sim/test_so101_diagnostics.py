@@ -36,3 +36,20 @@ def test_so101_diagnostics_trains_diagnoses_and_reports_grad_share(tiny_dataset,
     assert "queries_l1: finished with these settings, kept" in again.stdout
     assert (out / "runs" / "queries_l1.train.log").stat().st_mtime_ns == trained
     assert (out / "report.md").read_text() == report
+
+
+def test_report_table_shows_the_flow_gradient_share_only_for_rows_with_queries():
+    """multi_frame logs grad_share_temp_vlm (0: it has no flow term) but no query share: its cell stays empty
+    instead of printing 'nan / 0.000'."""
+    sys.path.insert(0, str(REPO / "examples"))
+    try:
+        import so101_diagnostics
+    finally:
+        sys.path.remove(str(REPO / "examples"))
+    loss = {"correct": {"mean": 0.4, "ci95": 0.06}, "removed": {"relative_change": {"rel": 1.08, "ci95": 0.28}}}
+    rows = [{"name": "multi_frame", "loss": loss, "flow": {}, "grad_share": {"grad_share_temp_vlm": 0.0}},
+            {"name": "queries_l1", "loss": loss, "flow": {},
+             "grad_share": {"grad_share_temp_queries": 0.016, "grad_share_temp_vlm": 0.010}}]
+    lines = so101_diagnostics.table(rows).splitlines()
+    assert lines[2] == "| multi_frame | 0.4000 ± 0.0600 | +108.000 % ± 28.000 | n/a | n/a |  |  |  |"
+    assert lines[3].endswith("| 0.016 / 0.010 |")
