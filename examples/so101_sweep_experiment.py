@@ -61,6 +61,7 @@ ROWS = {
     "queries_l10": ("queries", 10.0, None),
 }
 SINGLE_FRAME_ROWS = ("pi05",)
+TRAIN_LOG_TIME = "%Y%m%d-%H%M%S"  # train.<start>.log: one log per lerobot-train attempt (training_seconds reads it)
 T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
 
 
@@ -74,7 +75,7 @@ def train_stage(run: Path, train_root: Path, row: str, seed: int, a) -> Path:
     step_file = last / "training_state" / "training_step.json"
     if done.is_file() and json.loads(step_file.read_text())["step"] >= a.steps:
         return last / "pretrained_model"
-    log = run / f"train.{time.strftime('%Y%m%d-%H%M%S')}.log"
+    log = run / f"train.{time.strftime(TRAIN_LOG_TIME)}.log"
     if done.is_file():  # a checkpoint before the end: LeRobot's own resume
         cmd = [str(VENV_BIN / "lerobot-train"), f"--config_path={last / 'pretrained_model' / 'train_config.json'}",
                "--resume=true"]
@@ -100,10 +101,10 @@ def train_stage(run: Path, train_root: Path, row: str, seed: int, a) -> Path:
 
 def training_seconds(run: Path) -> float:
     """Wall time of every lerobot-train attempt of a row-seed, a killed one and its resumptions included: each
-    attempt's log is named by its start (train.<%Y%m%d-%H%M%S>.log, train_stage) and last written when it ended."""
+    attempt's log is named by its start (TRAIN_LOG_TIME, train_stage) and last written when it ended."""
     total = 0.0
     for log in sorted(run.glob("train.*.log")):
-        start = time.mktime(time.strptime(log.name.split(".")[1], "%Y%m%d-%H%M%S"))
+        start = time.mktime(time.strptime(log.name.split(".")[1], TRAIN_LOG_TIME))
         total += max(0.0, log.stat().st_mtime - start)
     return total
 
@@ -248,10 +249,21 @@ def bound_excess(heldout: dict) -> tuple[float, float] | None:
     if "ambiguous" not in per:
         return None
     diff = np.asarray(per["flow_matching_loss"]) - np.asarray(per["flow_matching_bound"])
-    flags, episodes = np.asarray(per["ambiguous"], bool), np.asarray(per["episode"])
-    per_episode = np.array([diff[flags & (episodes == e)].mean() for e in np.unique(episodes[flags])])
-    half = T95.get(len(per_episode) - 1, 1.96) * per_episode.std(ddof=1) / math.sqrt(len(per_episode))
-    return float(per_episode.mean()), float(half)
+    return ambiguous_per_episode(diff, per)
+
+
+def t_interval(values) -> tuple[float, float]:
+    """Mean and the half-width of its 95 % t interval (two values at least)."""
+    v = np.asarray(values, float)
+    return float(v.mean()), float(T95.get(len(v) - 1, 1.96) * v.std(ddof=1) / math.sqrt(len(v)))
+
+
+def ambiguous_per_episode(per_frame_values, per_frame: dict) -> tuple[float, float]:
+    """A per-frame quantity averaged over each held-out episode's ambiguous frames, then over the episodes, with a
+    95 % t interval across them (frames of one episode are not independent)."""
+    flags, episodes = np.asarray(per_frame["ambiguous"], bool), np.asarray(per_frame["episode"])
+    values = np.asarray(per_frame_values)
+    return t_interval([values[flags & (episodes == e)].mean() for e in np.unique(episodes[flags])])
 
 
 # Row pairs the table compares frame by frame: the flow term's effect (lambda against 0, the same initialisation per
@@ -276,17 +288,11 @@ def paired_difference(results_a: list[dict], results_b: list[dict]) -> dict | No
             raise ValueError(f"{ra['row']} seed {ra['seed']} and {rb['row']} seed {rb['seed']} were measured on "
                              "different held-out frames; pair only results of one held-out recording")
         diff = np.asarray(pa["flow_matching_loss"]) - np.asarray(pb["flow_matching_loss"])
-        flags, episodes = np.asarray(pa["ambiguous"], bool), np.asarray(pa["episode"])
-        per_episode = np.array([diff[flags & (episodes == e)].mean() for e in np.unique(episodes[flags])])
-        half = T95.get(len(per_episode) - 1, 1.96) * per_episode.std(ddof=1) / math.sqrt(len(per_episode))
-        per_seed[ra["seed"]] = (float(per_episode.mean()), float(half))
+        per_seed[ra["seed"]] = ambiguous_per_episode(diff, pa)
     if not per_seed:
         return None
-    means = np.array([m for m, _ in per_seed.values()])
-    across = None  # one seed has no spread across seeds
-    if len(means) > 1:
-        across = (float(means.mean()), float(T95.get(len(means) - 1, 1.96) * means.std(ddof=1) / math.sqrt(len(means))))
-    return {"per_seed": per_seed, "across_seeds": across}
+    means = [m for m, _ in per_seed.values()]
+    return {"per_seed": per_seed, "across_seeds": t_interval(means) if len(means) > 1 else None}  # 1 seed: no spread
 
 
 def comparison_table(done: list[dict]) -> str:
@@ -307,33 +313,30 @@ def interval(values) -> str:
     v = np.asarray(values, float)
     if len(v) < 2:
         return f"{v.mean():.4f}" if len(v) else "–"
-    half = T95.get(len(v) - 1, 1.96) * v.std(ddof=1) / math.sqrt(len(v))
-    return f"{v.mean():.4f} ± {half:.4f}"
+    return "{:.4f} ± {:.4f}".format(*t_interval(v))
 
 
 def pct(values) -> str:
     v = 100 * np.asarray(values, float)
     if len(v) < 2:
         return f"{v.mean():+.1f} %" if len(v) else "–"
-    half = T95.get(len(v) - 1, 1.96) * v.std(ddof=1) / math.sqrt(len(v))
-    return f"{v.mean():+.1f} ± {half:.1f} %"
+    return "{:+.1f} ± {:.1f} %".format(*t_interval(v))
 
 
 def table(root: Path, results: Path | None = None) -> str:
-    found, source = {}, {}
     paths = sorted((root / "runs").glob("*/seed*/done.json"))
     if results is not None and Path(results).is_dir():  # kept results of other machines / sessions
         paths += sorted(Path(results).glob("*_seed*.json"))  # after the local ones: the kept record wins
+    found = {}  # (row, seed) -> (result, the file it came from)
     for p in paths:
         d = json.loads(p.read_text())
-        found[(d["row"], d["seed"])] = d
-        source[(d["row"], d["seed"])] = p
-    done = list(found.values())
+        found[(d["row"], d["seed"])] = (d, p)
+    done = [d for d, _ in found.values()]
     if not done:
         return "no row-seed has finished yet"
     budgets = {}
-    for key, d in found.items():
-        budgets.setdefault((d["steps"], d["batch_size"]), []).append(source[key])
+    for d, p in found.values():
+        budgets.setdefault((d["steps"], d["batch_size"]), []).append(p)
     if len(budgets) > 1:  # one table is one budget: rows trained for different steps are not comparable
         raise ValueError("these results were trained with different budgets; print one --out / --results pair at a "
                          "time: " + "; ".join(f"{s} steps x batch {b}: {', '.join(str(p) for p in ps[:3])}"
