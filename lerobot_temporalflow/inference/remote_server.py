@@ -44,7 +44,8 @@ class TemporalFlowServerConfig(ServerConfig):
     explicit ``--insecure`` that a non-loopback endpoint without mutual TLS needs."""
 
     tls: TLSConfig = field(default_factory=TLSConfig)
-    insecure: bool = False
+    # nargs="?": a bare `--insecure` (as the messages and docs spell it) means true; `--insecure=false` still parses
+    insecure: bool = field(default=False, metadata={"custom_args": {"nargs": "?", "const": "true"}})
 
     def __post_init__(self) -> None:
         if not self.zenoh.connect_endpoints and not self.zenoh.listen_endpoints:

@@ -175,8 +175,21 @@ def test_serve_refuses_a_network_endpoint_without_mutual_tls_and_bad_tls_files(c
     served = secure_transport(draccus.parse(TemporalFlowServerConfig, args=[*args, *tls]))
     assert served.zenoh.listen_endpoints == ["tls/127.0.0.1:7447"]  # TLS flags alone: the loopback TLS default
     insecure = secure_transport(draccus.parse(TemporalFlowServerConfig, args=[
-        *args, "--insecure=true", "--zenoh.listen_endpoints=[tcp/0.0.0.0:7447]"]))
+        *args, "--insecure", "--zenoh.listen_endpoints=[tcp/0.0.0.0:7447]"]))
     assert insecure.zenoh.listen_endpoints == ["tcp/0.0.0.0:7447"]  # the explicit opt-out
+
+
+def test_bare_insecure_flag_parses_through_the_console_script(tmp_path):
+    """`--insecure` as the refusal message and the docs spell it: the exposure rule is lifted (the warning), and the
+    run goes on to load the checkpoint (absent here, so no socket ever opens on 0.0.0.0)."""
+    args = [*(a for a in server_args(tmp_path / "absent", 1) if not a.startswith("--zenoh")),
+            "--zenoh.listen_endpoints=[tcp/0.0.0.0:7447]"]
+    res = subprocess.run([str(BIN / "lerobot-temporalflow-serve"), *args, "--insecure"], capture_output=True,
+                         text=True, env=ENV, timeout=120)
+    log = res.stdout + res.stderr
+    assert "expected one argument" not in log and "refusing" not in log, log[-3000:]
+    assert "--insecure: endpoints ['tcp/0.0.0.0:7447'] are served as given" in log, log[-3000:]
+    assert res.returncode != 0 and "Policy server ready" not in log  # the absent checkpoint stops it
 
 
 def test_exposure_rule_and_the_zenoh_file_the_flags_write(lab, tmp_path):
