@@ -32,6 +32,18 @@ TLS_KEY = "transport/link/tls"
 Role = Literal["server", "robot"]
 
 
+# What to do about an out-of-date certificate: lerobot-temporalflow-certs signs more robot certificates with an
+# existing CA (--add-robot, a name not yet used: nothing is overwritten), but a server certificate only with a new CA.
+RENEW_ADVICE: dict[Role, str] = {
+    "robot": "sign a new one with the same CA (lerobot-temporalflow-certs --add-robot <a new name> --out <the CA's "
+             "folder>) and give the robot its .pem/.key",
+    "server": "a server certificate comes only with a new lab CA (--add-robot signs robot certificates only): "
+              "lerobot-temporalflow-certs --out <a new folder> --server-host <each name the robots connect to> "
+              "--robot <each robot>, then give the GPU host its server.pem/.key and ca.pem and every robot its own "
+              ".pem/.key and the new ca.pem",
+}
+
+
 class TLSSetupError(ValueError):
     """A TLS file or setting that cannot work; the message names the flag and the file."""
 
@@ -87,8 +99,8 @@ class TLSConfig:
             now = dt.datetime.now(dt.timezone.utc)
             if not cert.not_valid_before_utc <= now <= cert.not_valid_after_utc:
                 raise TLSSetupError(f"{flag}.certificate {self.certificate} is valid from {cert.not_valid_before_utc} "
-                                    f"to {cert.not_valid_after_utc}, not now ({now:%Y-%m-%d %H:%M} UTC): make a new "
-                                    "one (lerobot-temporalflow-certs --add-robot, or a new --out)")
+                                    f"to {cert.not_valid_after_utc}, not now ({now:%Y-%m-%d %H:%M} UTC): "
+                                    f"{RENEW_ADVICE[role]}")
             try:
                 cert.verify_directly_issued_by(ca)
             except Exception as e:  # noqa: BLE001 - ValueError/TypeError/InvalidSignature: all "not this CA's"

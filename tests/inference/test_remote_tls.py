@@ -67,10 +67,37 @@ def lab(tmp_path_factory) -> Path:
     long_ago = dt.datetime(2020, 1, 1, tzinfo=dt.timezone.utc)
     certs.write_pair(out, "expired", certs.issue(ca, "expired", server=False, not_before=long_ago,
                                                  not_after=long_ago + dt.timedelta(days=30)))
+    certs.write_pair(out, "expired_server", certs.issue(ca, "127.0.0.1", hosts=["127.0.0.1"], server=True,
+                                                        not_before=long_ago,
+                                                        not_after=long_ago + dt.timedelta(days=30)))
     rogue = certs.make_ca("someone else's CA")
     certs.write_pair(out, "rogue_ca", rogue)
-    certs.write_pair(out, "self_signed", certs.issue(rogue, "robot", server=False))
+    certs.write_pair(out, "other_ca", certs.issue(rogue, "robot", server=False))
+    certs.write_pair(out, "self_signed", self_signed_robot("robot"))
     return out
+
+
+def self_signed_robot(name: str):
+    """A client certificate issued by its own key (issuer = subject, no CA at all), otherwise as certs.issue makes
+    a robot's."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    from lerobot_temporalflow.inference import certs
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)])
+    now = dt.datetime.now(dt.timezone.utc)
+    cert = (x509.CertificateBuilder().subject_name(subject).issuer_name(subject).public_key(key.public_key())
+            .serial_number(x509.random_serial_number()).not_valid_before(now - dt.timedelta(minutes=5))
+            .not_valid_after(now + dt.timedelta(days=30))
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
+            .add_extension(x509.SubjectAlternativeName([x509.DNSName(name)]), critical=False)
+            .sign(key, hashes.SHA256()))
+    return certs.Issued(key, cert)
 
 
 def test_certs_cli_makes_a_verifiable_lab_and_never_overwrites(lab, tmp_path):
@@ -81,8 +108,13 @@ def test_certs_cli_makes_a_verifiable_lab_and_never_overwrites(lab, tmp_path):
     ca, server, robot = load("ca.pem"), load("server.pem"), load("robot.pem")
     server.verify_directly_issued_by(ca)
     robot.verify_directly_issued_by(ca)
-    with pytest.raises(ValueError):
-        load("self_signed.pem").verify_directly_issued_by(ca)
+    for name in ("self_signed.pem", "other_ca.pem"):
+        with pytest.raises(ValueError):
+            load(name).verify_directly_issued_by(ca)
+    self_signed = load("self_signed.pem")  # truly self-signed: its own issuer, its signature checks with its own key
+    assert self_signed.issuer == self_signed.subject
+    self_signed.verify_directly_issued_by(self_signed)
+    assert load("other_ca.pem").issuer == load("rogue_ca.pem").subject != ca.subject
     assert ca.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
     sans = server.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
     assert [str(ip) for ip in sans.get_values_for_type(x509.IPAddress)] == ["127.0.0.1"]
@@ -163,9 +195,12 @@ def test_serve_refuses_a_network_endpoint_without_mutual_tls_and_bad_tls_files(c
     assert f"is not signed by --tls.ca {lab / 'rogue_ca.pem'}" in msg, msg
     msg = _refusal(checkpoint, *tls[1:])
     assert msg.startswith("--tls.ca is required with TLS"), msg
-    msg = _refusal(checkpoint, f"--tls.ca={lab / 'ca.pem'}", f"--tls.certificate={lab / 'expired.pem'}",
-                   f"--tls.private_key={lab / 'expired.key'}")
-    assert "expired.pem is valid from 2020-01-01" in msg, msg
+    msg = _refusal(checkpoint, f"--tls.ca={lab / 'ca.pem'}", f"--tls.certificate={lab / 'expired_server.pem'}",
+                   f"--tls.private_key={lab / 'expired_server.key'}")
+    assert "expired_server.pem is valid from 2020-01-01" in msg, msg
+    # the advice for a server certificate: a new lab (--add-robot signs robot certificates only)
+    assert "a server certificate comes only with a new lab CA (--add-robot signs robot certificates only): " \
+           "lerobot-temporalflow-certs --out <a new folder> --server-host" in msg, msg
 
     import draccus
 
@@ -239,8 +274,12 @@ def test_robot_config_checks_its_tls_before_connecting(lab):
         TemporalFlowRemoteConfig(endpoint="tcp/gpu:7447", tls=robot, **kw)
     expired = TLSConfig(ca=str(lab / "ca.pem"), certificate=str(lab / "expired.pem"),
                         private_key=str(lab / "expired.key"))
-    with pytest.raises(TLSSetupError, match=r"--inference.tls.certificate .*expired.pem is valid from 2020-01-01"):
+    with pytest.raises(TLSSetupError, match=r"--inference.tls.certificate .*expired.pem is valid from 2020-01-01.*"
+                                            r"sign a new one with the same CA \(lerobot-temporalflow-certs --add-robot"):
         TemporalFlowRemoteConfig(endpoint="tls/gpu:7447", tls=expired, **kw)
+    for name in ("self_signed", "other_ca"):  # refused before connecting, as the server would refuse them
+        with pytest.raises(TLSSetupError, match=rf"{name}.pem is not signed by --inference.tls.ca .*ca.pem"):
+            TemporalFlowRemoteConfig(endpoint="tls/gpu:7447", tls=robot_tls(lab, name), **kw)
     cfg = TemporalFlowRemoteConfig(endpoint="tls/gpu:7447", tls=robot, **kw)
     transport = cfg.for_transport()
     from lerobot_temporalflow.inference.tls import file_tls
@@ -357,8 +396,9 @@ def hostile_connect(endpoint: str, zenoh_settings: dict | None) -> str:
 @pytest.mark.timeout(600)
 def test_mutual_tls_rollout_gets_the_local_chunks_and_hostile_clients_are_refused(tls_server, lab, reference_runner):
     """A robot with its certificate runs an episode over tls/127.0.0.1; meanwhile a client with no certificate, a
-    self-signed one, an expired one and plain TCP to the TLS port are each refused, and the robot's run is not
-    disturbed: every chunk is bitwise the local one for its tick (what plain TCP gives, test_remote.py)."""
+    self-signed one, one signed by another CA, an expired one and plain TCP to the TLS port are each refused, and the
+    robot's run is not disturbed: every chunk is bitwise the local one for its tick (what plain TCP gives,
+    test_remote.py)."""
     from lerobot_temporalflow.inference.tls import TLSConfig
 
     port = tls_server.endpoint.rsplit(":", 1)[1]
@@ -368,6 +408,9 @@ def test_mutual_tls_rollout_gets_the_local_chunks_and_hostile_clients_are_refuse
         "self-signed": (tls_server.endpoint, {"root_ca_certificate": ca, "enable_mtls": True,
                                               "connect_certificate": str(lab / "self_signed.pem"),
                                               "connect_private_key": str(lab / "self_signed.key")}),
+        "another CA's": (tls_server.endpoint, {"root_ca_certificate": ca, "enable_mtls": True,
+                                               "connect_certificate": str(lab / "other_ca.pem"),
+                                               "connect_private_key": str(lab / "other_ca.key")}),
         "expired": (tls_server.endpoint, {"root_ca_certificate": ca, "enable_mtls": True,
                                           "connect_certificate": str(lab / "expired.pem"),
                                           "connect_private_key": str(lab / "expired.key")}),
@@ -400,8 +443,8 @@ def test_mutual_tls_rollout_gets_the_local_chunks_and_hostile_clients_are_refuse
     with pytest.raises(ConnectionError, match=r"Over TLS, a refused handshake looks the same: the host in "
                                               r"tls/127.0.0.1:\d+ must be one of the server certificate's names"):
         engine_for(tls_server.endpoint, TLSConfig(ca=str(lab / "rogue_ca.pem"),
-                                                  certificate=str(lab / "self_signed.pem"),
-                                                  private_key=str(lab / "self_signed.key")),
+                                                  certificate=str(lab / "other_ca.pem"),
+                                                  private_key=str(lab / "other_ca.key")),
                    handshake_timeout_s=3.0)
     assert tls_server.alive()
 
