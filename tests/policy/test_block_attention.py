@@ -15,6 +15,7 @@ from lerobot_temporalflow.temporal.block_attention import (
     plan_blocks,
 )
 from lerobot.policies.common.vla_utils import prepare_attention_masks_4d
+from tests.numerics import assert_equal_up_to_summation_order, magnitude
 from tests.policy.tiny import make_policy_and_processors, training_batch
 
 G = TokenGroup
@@ -62,13 +63,13 @@ def test_blockwise_equals_dense_masked_eager_attention(mode):
     sparse, weights = blockwise_attention(_Attn(), q, k, v, mask, 0.25, plan_blocks(groups, groups, mode))
     assert weights is None and sparse.shape == dense.shape == (2, t, 8, 16)
     reads = allowed.any(-1)  # (B, T): rows that read something; padding rows are never read by anyone
-    torch.testing.assert_close(sparse[reads], dense[reads], rtol=0, atol=1e-6)
+    assert_equal_up_to_summation_order(sparse[reads], dense[reads], what="attention")
     # Suffix-only queries over cached prefix + suffix keys (the denoising step).
     suffix = slice(t - 3, t)
     dense_s, _ = modeling_gemma.eager_attention_forward(_Attn(), q[:, :, suffix], k, v, mask[:, :, suffix], 0.25)
     sparse_s, _ = blockwise_attention(_Attn(), q[:, :, suffix], k, v, mask[:, :, suffix], 0.25,
                                       plan_blocks(groups[suffix], groups, mode))
-    torch.testing.assert_close(sparse_s, dense_s, rtol=0, atol=1e-6)
+    assert_equal_up_to_summation_order(sparse_s, dense_s, what="suffix attention")
 
 
 @pytest.mark.parametrize("mode", ["queries", "q8_only", "q15_only", "multi_frame", "none"])
@@ -88,7 +89,7 @@ def test_key_padding_mask_under_a_plan_equals_the_layout_mask(mode):
     sparse, _ = blockwise_attention(_Attn(), q, k, v, keys, 0.25, plan)
     reads = allowed.any(-1)
     assert not reads.all()  # the padded rows: read by nobody, they now read their block's real keys instead
-    torch.testing.assert_close(sparse[reads], dense[reads], rtol=0, atol=1e-6)
+    assert_equal_up_to_summation_order(sparse[reads], dense[reads], what="attention, key padding")
     # the same through the two entry points the policy uses: the plan as the language model's keyword / bound
     via_dispatch, _ = dispatch_attention(_Attn(), q, k, v, keys, 0.25, block_plan=plan)
     torch.testing.assert_close(via_dispatch, sparse, rtol=0, atol=0)
@@ -152,13 +153,15 @@ def test_policy_block_sparse_matches_dense_and_is_used(tiny_dataset, mode, monke
     steps = policy.config.num_inference_steps  # denoising steps
     # every layer (2) of the training pass, the prefix pass and each denoising step went through the plan
     assert n_d == 0 and n_s == 2 * (1 + 1 + steps)
-    torch.testing.assert_close(l_s, l_d, rtol=0, atol=1e-5)
+    # the same values in another fp32 summation order (tests/numerics.py)
+    assert_equal_up_to_summation_order(l_s, l_d, what="loss")
     for key in ("action_loss", "flow_loss") if mode == "queries" else ("action_loss",):
-        assert abs(i_s[key] - i_d[key]) <= 1e-5, key
+        assert_equal_up_to_summation_order(i_s[key], i_d[key], what=key)
     assert g_s.keys() == g_d.keys()
+    scale = magnitude(*g_d.values())
     for n in g_d:
-        torch.testing.assert_close(g_s[n], g_d[n], rtol=1e-3, atol=1e-5, msg=n)
-    torch.testing.assert_close(a_s, a_d, rtol=0, atol=1e-5)
+        assert_equal_up_to_summation_order(g_s[n], g_d[n], scale=scale, what=f"gradient {n}")
+    assert_equal_up_to_summation_order(a_s, a_d, what="actions")
 
 
 def test_a_plan_first_made_in_inference_mode_serves_a_training_backward():

@@ -20,6 +20,7 @@ from lerobot.policies.common.flow_matching import FlowConvention, make_flow_matc
 from lerobot_temporalflow.constants import flow_key, flow_mask_key
 from lerobot_temporalflow.temporal import masked_flow_loss
 from tests.inference.test_policy_history import configured, raw_obs
+from tests.numerics import assert_equal_up_to_summation_order, magnitude
 from tests.policy.tiny import HEAD, WRIST, make_policy_and_processors, make_tiny_pi05_policy, training_batch
 
 MODES = ("queries", "q8_only", "q15_only", "multi_frame", "none")  # HISTORY_MODES but mem (its own test below)
@@ -118,8 +119,7 @@ def assert_same_velocity(got, want, exact):
     if exact:
         assert torch.equal(got, want), (got - want).abs().max().item()
     else:
-        diff = (got - want).abs().max().item()
-        assert diff <= 1e-6, diff  # fp32 summation order only, see exact_in
+        assert_equal_up_to_summation_order(got, want, what="velocity")  # fp32 summation order only, see exact_in
 
 
 # 1. Training forward == inference step -----------------------------------------------------------------------------
@@ -161,6 +161,29 @@ def test_training_velocity_is_the_denoising_step_velocity(built, mode, kernel, c
         keep_all = lambda self, kv, pads, groups: (kv, pads, groups)  # noqa: E731
         monkeypatch.setattr(type(policy.model), "action_readable_cache", keep_all)
         assert torch.equal(denoising_velocity(policy, batch, noise, ones), v_train)
+
+
+def test_the_summation_order_comparison_catches_a_real_difference(built):
+    """The tolerance of the non-exact pair above (dense kernel with queries) is tight enough to see a real change: the
+    denoising step with one output bias moved by 2e-5 of the velocity's magnitude is refused, the unchanged one passes."""
+    policy, batch = built("queries", "dense", "all")
+    actions = policy.prepare_action(batch)
+    generator = torch.Generator().manual_seed(0)
+    noise, time = torch.randn(actions.shape, generator=generator), torch.rand(actions.shape[0], generator=generator)
+    v_train = training_velocity(policy, batch, noise, time)
+    x_t, _, _ = make_flow_matching_inputs(actions, noise, time, convention=FlowConvention.NOISE_AT_ONE)
+    assert_equal_up_to_summation_order(denoising_velocity(policy, batch, x_t, time), v_train)
+    bias = policy.model.action_out_proj.bias
+    original = bias.detach().clone()
+    with torch.no_grad():
+        bias[0] += 2e-5 * magnitude(v_train)
+    try:
+        moved = denoising_velocity(policy, batch, x_t, time)
+    finally:
+        with torch.no_grad():
+            bias.copy_(original)
+    with pytest.raises(AssertionError, match="more than summation order explains"):
+        assert_equal_up_to_summation_order(moved, v_train, what="velocity with a moved bias")
 
 
 # 2. Knowledge insulation --------------------------------------------------------------------------------------------
@@ -207,16 +230,18 @@ def test_knowledge_insulation_changes_gradients_not_values(tiny_dataset, kernel)
     else:
         # KI's split rows are evaluated by pi05's eager kernel over the full layout mask (the block plan describes
         # unsplit rows only, block_attention.joint_attention): the same values in another fp32 summation order
-        # (4.8e-7 at most measured on losses ~1)
-        assert abs(l0.item() - l1.item()) <= 1e-6
-        assert (a0 - a1).abs().max().item() <= 1e-6
-        assert max((f0[rho] - f1[rho]).abs().max().item() for rho in f0) <= 1e-6
+        # (a few ulps of the largest per-element loss, ~8; tests/numerics.py)
+        assert_equal_up_to_summation_order(l1, l0, what="loss")
+        assert_equal_up_to_summation_order(a1, a0, what="per-element action loss")
+        for rho in f0:
+            assert_equal_up_to_summation_order(f1[rho], f0[rho], what=f"flow {rho}")
     # the prefix pass and the denoising steps never split rows: inference is untouched
     assert torch.equal(c0, c1)
     assert sum(g.abs().sum().item() for g in gv0) > 0  # without KI, L_action trains the VLM and the queries
     assert all(not g.any() for g in gv1)
-    for g0, g1 in zip(ge0, ge1, strict=True):
-        torch.testing.assert_close(g1, g0, rtol=1e-4, atol=1e-7)  # fp32 summation order (block_sparse vs eager)
+    scale = magnitude(*ge0)
+    for g0, g1 in zip(ge0, ge1, strict=True):  # fp32 summation order (block_sparse vs eager)
+        assert_equal_up_to_summation_order(g1, g0, scale=scale, what="expert gradient")
     assert sum(g.abs().sum().item() for g in ge1) > 0
 
 
@@ -396,5 +421,5 @@ def test_temp_loss_is_the_batch_mean_with_unsupervised_rows_as_zero(tiny_dataset
     assert torch.equal(per_rho[8][is_pad[:, 1]], torch.zeros(int(is_pad[:, 1].sum())))
     assert info["flow_loss"] == temp.mean().item()  # the same fp32 ops as forward: exact
     assert abs(info["flow_loss"] - temp[supervised].mean().item()) > 1e-6  # not renormalised to supervised rows
-    torch.testing.assert_close(loss.detach(), info["action_loss"] + policy.config.flow_loss_weight * temp.mean(),
-                               rtol=0, atol=1e-6)
+    assert_equal_up_to_summation_order(loss.detach(), info["action_loss"] + policy.config.flow_loss_weight * temp.mean(),
+                                       what="L_action + lambda L_temp")

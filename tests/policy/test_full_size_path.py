@@ -3,6 +3,7 @@
 import pytest
 import torch
 
+from tests.numerics import assert_equal_up_to_summation_order, magnitude
 from tests.policy.tiny import make_policy_and_processors, training_batch
 
 
@@ -24,8 +25,9 @@ def test_gradient_checkpointing_with_the_block_sparse_kernel_gives_the_same_grad
     loss_gc, got = _grads(tiny_dataset, attention_kernel="block_sparse", gradient_checkpointing=True)
     assert torch.equal(loss, loss_gc)  # the forward is the same computation
     assert sorted(ref) == sorted(got)
+    scale = magnitude(*ref.values())
     for k in ref:  # recomputation reorders nothing in the maths; float summation order may differ
-        torch.testing.assert_close(got[k], ref[k], rtol=1e-5, atol=1e-7, msg=k)
+        assert_equal_up_to_summation_order(got[k], ref[k], scale=scale, what=f"gradient {k}")
 
 
 @pytest.mark.parametrize("mode", ["queries", "multi_frame"])

@@ -8,6 +8,7 @@ import torch
 
 from lerobot_temporalflow import TemporalFlowPolicy
 from lerobot_temporalflow.temporal import TokenGroup
+from tests.numerics import assert_equal_up_to_summation_order
 from tests.policy.tiny import HEAD, make_dataset, make_policy_and_processors, make_tiny_pi05_policy, training_batch
 
 
@@ -188,7 +189,7 @@ def test_warm_start_from_pi05_checkpoint_matches_pi05_actions(tiny_dataset, tmp_
     tokens, masks = batch["observation.language.tokens"], batch["observation.language.attention_mask"]
     expected = source.model.sample_actions(images, img_masks, tokens, masks, noise=noise)  # pi05's own code
     ours = policy.model.sample_actions(images, img_masks, tokens, masks, noise=noise)
-    assert (ours - expected).abs().max().item() <= 1e-6
+    assert_equal_up_to_summation_order(ours, expected, what="actions vs pi05's sample_actions")
 
     with caplog.at_level(logging.INFO, logger="lerobot_temporalflow.modeling_temporalflow"):
         full, _, _ = make_policy_and_processors(tiny_dataset.meta, init_from_pi05=str(tmp_path / "pi05"))
