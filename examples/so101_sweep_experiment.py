@@ -134,11 +134,24 @@ def eval_stage(run: Path, ckpt: Path, a) -> dict:
         shutil.rmtree(out, ignore_errors=True)
         run_logged(["nice", "-n", str(a.nice), str(VENV_BIN / "lerobot-eval"), f"--policy.path={ckpt}",
                     "--policy.device=cpu", "--env.type=so101_sweep", f"--env.episode_length={a.eval_length}",
+                    f"--env.rollout_log={out / 'rollouts.jsonl'}",
                     f"--eval.n_episodes={a.eval_episodes}", "--eval.batch_size=1", "--eval.use_async_envs=false",
                     f"--seed={a.eval_seed}", f"--output_dir={out}"], run / "eval.log")
     data = json.loads(info.read_text())
     succ = [bool(s) for task in data["per_task"] for s in task["metrics"]["successes"]]
-    return {"successes": sum(succ), "n": len(succ)}
+    return {"successes": sum(succ), "n": len(succ), **replan_summary(out / "rollouts.jsonl", ckpt)}
+
+
+def replan_summary(rollout_log: Path, ckpt: Path) -> dict:
+    """so101_sweep.replan_directions of an eval's rollouts at the checkpoint's replan interval, without the
+    per-replan records (the rollout log keeps them)."""
+    from lerobot_temporalflow.sim.so101_sweep import replan_directions
+
+    if not rollout_log.is_file():
+        return {}
+    n_action_steps = json.loads((ckpt / "config.json").read_text())["n_action_steps"]
+    summary = replan_directions(rollout_log, n_action_steps)
+    return {"replans": {k: v for k, v in summary.items() if k != "records"}}
 
 
 def kept_result(a, row: str, seed: int) -> Path | None:
@@ -160,6 +173,8 @@ def row_seed(root: Path, row: str, seed: int, a) -> dict:
     run.mkdir(parents=True, exist_ok=True)
     times = {}
     ckpt = train_stage(run, root / "data" / "train", row, seed, a)
+    if a.train_only:
+        return {"row": row, "seed": seed, "checkpoint": str(ckpt)}
     times["train_s"] = training_seconds(run)  # every attempt: a stop and its resumption count both
     t = time.perf_counter()
     heldout = measure_stage(run, ckpt, root / "data" / "heldout", a)
@@ -177,8 +192,8 @@ def row_seed(root: Path, row: str, seed: int, a) -> dict:
     if kept is not None:  # the table's numbers and the per-frame losses (the paired comparison with the bound)
         kept.parent.mkdir(parents=True, exist_ok=True)
         kept.write_text(json.dumps(result, indent=1))
-    amb, other = heldout["ambiguous"], heldout["other"]
-    print(f"[{time.strftime('%H:%M:%S')}] {row} seed {seed} done: flow-matching loss ambiguous "
+    amb, other = primary_split(heldout), heldout["other"]
+    print(f"[{time.strftime('%H:%M:%S')}] {row} seed {seed} done: flow-matching loss primary "
           f"{amb['flow_matching_loss']:.4f} (single-frame bound {amb['flow_matching_bound']:.4f}), other "
           f"{other['flow_matching_loss']:.4f}, success {ev['successes']}/{ev['n']} "
           f"({times['train_s'] / 60:.1f} min train)", flush=True)
@@ -186,9 +201,17 @@ def row_seed(root: Path, row: str, seed: int, a) -> dict:
 
 
 # ------------------------------------------------------------------------------------------------ measure
-def measure(checkpoint: Path, heldout: Path, train: Path | None = None, seed: int = 0, batch_size: int = 8) -> dict:
-    """Held-out action error and flow-matching loss of a checkpoint on every held-out frame, split by the recorded
-    ambiguity flag, and the single-frame bound in the same (normalized) units."""
+NOISE_DRAWS = 4  # flow-matching draws (noise, time) per held-out frame: the per-frame loss is their mean
+
+
+def measure(checkpoint: Path, heldout: Path, train: Path | None = None, draws: int = NOISE_DRAWS,
+            batch_size: int = 8) -> dict:
+    """Held-out flow-matching loss (``draws`` noise/time draws per frame, the same for every model) and sampled chunk
+    error of a checkpoint on every held-out frame, next to the single-frame bounds in the same normalized units:
+    the loss of the Bayes-optimal single-frame velocity at the same draws, and the error of that velocity's own
+    Euler sampler from the same noise (so101_sweep.flow_matching_bound / sampler_error). The bounds are taken over
+    the scored frames (after the pre-roll: full history for every member of a twin group). Splits: ``primary``
+    (ambiguous and scored), ``other`` (scored, not ambiguous), ``pre_roll`` (padded history; no bound)."""
     import torch
     from lerobot.utils.constants import ACTION
 
@@ -197,59 +220,82 @@ def measure(checkpoint: Path, heldout: Path, train: Path | None = None, seed: in
 
     policy, pre, ds, _, _ = load(checkpoint, heldout)
     cfg = policy.config
-    policy.config.flow_loss_weight = 0.0
+    trained_flow_loss_weight = cfg.flow_loss_weight  # as trained: the result keeps it
+    policy.config.flow_loss_weight = 0.0  # the action term only (evaluate_batch); no label is read
     frames = ds.hf_dataset.with_format("numpy")
     flags = np.asarray(frames["labels.ambiguous"]).reshape(-1).astype(bool)
+    scored = np.asarray(frames["labels.scored"]).reshape(-1).astype(bool)
     episodes = np.asarray(frames["episode_index"]).reshape(-1)
-    err, fm, targets, valids, noises, times = [], [], [], [], [], []
     shape = (cfg.chunk_size, cfg.max_action_dim)
-    collate = torch.utils.data.default_collate
     a_dim = cfg.output_features[ACTION].shape[0]
+    fm = np.zeros((draws, len(ds)))
+    err, targets, valids, noises, times = [], [], [], [[] for _ in range(draws)], [[] for _ in range(draws)]
     with torch.no_grad():
         for s in range(0, len(ds), batch_size):
             idx = list(range(s, min(len(ds), s + batch_size)))
-            batch = pre(collate([ds[i] for i in idx]))
-            noise, t = matched_noise_time(policy.model, idx, seed, shape, "cpu")
-            per_sample, _, _ = evaluate_batch(policy, batch, noise, t)
-            fm += per_sample.tolist()
-            pred = policy._predict_chunk(batch, noise=noise)[:, :, :a_dim]  # (B, chunk, A), normalized
+            batch = pre(torch.utils.data.default_collate([ds[i] for i in idx]))
+            for d in range(draws):  # draw d of frame i: seeded by (d, i), the same for every model
+                noise, t = matched_noise_time(policy.model, idx, d, shape, "cpu")
+                fm[d, idx] = evaluate_batch(policy, batch, noise, t)[0].numpy()
+                noises[d].append(noise[:, :, :a_dim].numpy())
+                times[d].append(t.numpy())
+                if d == 0:  # one sampled chunk per frame, from draw 0's noise
+                    pred = policy._predict_chunk(batch, noise=noise)[:, :, :a_dim]  # (B, chunk, A), normalized
             target = batch[ACTION][:, :, :a_dim]
             valid = (~batch["action_is_pad"]).float()[..., None].expand_as(target)  # (B, chunk) -> (B, chunk, A)
             err += (((pred - target) ** 2 * valid).flatten(1).sum(1) / valid.flatten(1).sum(1)).tolist()
             targets.append(target.numpy())
             valids.append((~batch["action_is_pad"]).numpy())
-            noises.append(noise[:, :, :a_dim].numpy())
-            times.append(t.numpy())
-    err, fm = np.asarray(err), np.asarray(fm)
-    targets, valids, noises, times = (np.concatenate(v) for v in (targets, valids, noises, times))
+    err = np.asarray(err)
+    targets, valids = np.concatenate(targets), np.concatenate(valids)
+    noises, times = [np.concatenate(n) for n in noises], [np.concatenate(t) for t in times]
     # The bounds, in the units of the policy's loss (its normalized actions, as the batch carries them)
     recording = so101_sweep.load_frames(heldout, cfg.chunk_size)  # read once: the groups and the proof
-    groups = so101_sweep.twin_groups(recording["keys"])
-    fm_bound = so101_sweep.flow_matching_bound(targets, noises, times, valids, groups)
-    mse_bound = so101_sweep.within_group_error(targets, valids[..., None], groups)
+    if not np.array_equal(recording["scored"], scored) or not np.array_equal(recording["episode"], episodes):
+        raise ValueError(f"{heldout}: the recording read back differs from the policy's dataset view")
+    groups = so101_sweep.twin_groups(recording["keys"], scored)
+    fm_bound = np.mean([so101_sweep.flow_matching_bound(targets, noises[d], times[d], valids, groups)
+                        for d in range(draws)], axis=0)
+    sampler = so101_sweep.sampler_error(targets, noises[0], valids, groups, cfg.num_inference_steps)
+    mse_bound = so101_sweep.within_group_error(targets, valids, groups)
     proof = so101_sweep.single_frame_bound(heldout, train, chunk_size=cfg.chunk_size, frames=recording) \
         if train else None
+    loss = fm.mean(0)
 
-    def split(mask):
-        return {"flow_matching_loss": float(fm[mask].mean()), "flow_matching_bound": float(fm_bound[mask].mean()),
-                "sampled_error": float(err[mask].mean()), "mse_bound": float(np.nan_to_num(mse_bound[mask]).mean()),
-                "frames": int(mask.sum())}
+    def split(mask, with_bound=True):
+        out = {"flow_matching_loss": float(loss[mask].mean()), "sampled_error": float(err[mask].mean()),
+               "frames": int(mask.sum())}
+        if with_bound:
+            out.update(flow_matching_bound=float(fm_bound[mask].mean()),
+                       mse_bound=float(np.nan_to_num(mse_bound[mask]).mean()),
+                       sampler_error_bound=float(np.nan_to_num(sampler[mask]).mean()))
+        return out
 
-    return {"ambiguous": split(flags), "other": split(~flags), "radians": proof, "history_mode": cfg.history_mode,
-            "flow_loss_weight": cfg.flow_loss_weight, "tokenizer_max_length": cfg.tokenizer_max_length,
-            "per_frame": {"flow_matching_loss": fm.tolist(), "flow_matching_bound": fm_bound.tolist(),
-                          "ambiguous": flags.tolist(), "episode": episodes.tolist()}}
+    primary = flags & scored
+    return {"primary": split(primary), "other": split(~flags & scored), "pre_roll": split(~scored, False),
+            "noise_draws": draws, "radians": proof, "history_mode": cfg.history_mode,
+            "flow_loss_weight": trained_flow_loss_weight, "tokenizer_max_length": cfg.tokenizer_max_length,
+            "per_frame": {"flow_matching_loss": loss.tolist(), "flow_matching_bound": fm_bound.tolist(),
+                          "sampled_error": err.tolist(), "sampler_error_bound": np.nan_to_num(sampler).tolist(),
+                          "ambiguous": flags.tolist(), "scored": scored.tolist(), "episode": episodes.tolist()}}
+
+
+def primary_frames(per_frame: dict) -> np.ndarray:
+    """The frames the experiment is judged on: ambiguous and scored (a result of the task before the pre-roll
+    existed has no ``scored``: every frame counts as scored there)."""
+    flags = np.asarray(per_frame["ambiguous"], bool)
+    return flags & np.asarray(per_frame.get("scored", [True] * len(flags)), bool)
 
 
 def bound_excess(heldout: dict) -> tuple[float, float] | None:
-    """The flow-matching loss minus its single-frame bound on the ambiguous frames, paired frame by frame, with a
+    """The flow-matching loss minus its single-frame bound on the primary frames, paired frame by frame, with a
     95 % t interval across the held-out episodes (frames of one episode are not independent). None for a result
     measured before the per-frame flags were kept."""
     per = heldout["per_frame"]
     if "ambiguous" not in per:
         return None
     diff = np.asarray(per["flow_matching_loss"]) - np.asarray(per["flow_matching_bound"])
-    return ambiguous_per_episode(diff, per)
+    return primary_per_episode(diff, per)
 
 
 def t_interval(values) -> tuple[float, float]:
@@ -258,21 +304,22 @@ def t_interval(values) -> tuple[float, float]:
     return float(v.mean()), float(T95.get(len(v) - 1, 1.96) * v.std(ddof=1) / math.sqrt(len(v)))
 
 
-def ambiguous_per_episode(per_frame_values, per_frame: dict) -> tuple[float, float]:
-    """A per-frame quantity averaged over each held-out episode's ambiguous frames, then over the episodes, with a
+def primary_per_episode(per_frame_values, per_frame: dict) -> tuple[float, float]:
+    """A per-frame quantity averaged over each held-out episode's primary frames, then over the episodes, with a
     95 % t interval across them (frames of one episode are not independent)."""
-    flags, episodes = np.asarray(per_frame["ambiguous"], bool), np.asarray(per_frame["episode"])
+    flags, episodes = primary_frames(per_frame), np.asarray(per_frame["episode"])
     values = np.asarray(per_frame_values)
     return t_interval([values[flags & (episodes == e)].mean() for e in np.unique(episodes[flags])])
 
 
 # Row pairs the table compares frame by frame: the flow term's effect (lambda against 0, the same initialisation per
 # seed, since lambda changes no parameter) and the flow-supervised queries against raw history.
-COMPARISONS = (("queries_l1", "queries_l0"), ("queries_l10", "queries_l0"), ("queries_l1", "multi_frame"))
+COMPARISONS = (("queries_l1", "pi05"), ("queries_l0", "pi05"), ("queries_l1", "queries_l0"),
+               ("queries_l10", "queries_l0"), ("queries_l1", "multi_frame"))
 
 
 def paired_difference(results_a: list[dict], results_b: list[dict]) -> dict | None:
-    """Row A's flow-matching loss minus row B's on the ambiguous frames, frame by frame (every row is measured with
+    """Row A's flow-matching loss minus row B's on the primary frames, frame by frame (every row is measured with
     the same noise and time per frame), for each seed both rows have. Per seed: the mean with a 95 % t interval across
     the held-out episodes; across seeds: the mean of the per-seed means with a 95 % t interval across seeds (the
     seed is the unit the question is about). None when the rows share no seed with per-frame flags."""
@@ -284,11 +331,12 @@ def paired_difference(results_a: list[dict], results_b: list[dict]) -> dict | No
                 "ambiguous" not in rb["heldout"]["per_frame"]:
             continue
         pa, pb = ra["heldout"]["per_frame"], rb["heldout"]["per_frame"]
-        if pa["episode"] != pb["episode"] or pa["ambiguous"] != pb["ambiguous"]:
+        if pa["episode"] != pb["episode"] or pa["ambiguous"] != pb["ambiguous"] or \
+                pa.get("scored") != pb.get("scored"):
             raise ValueError(f"{ra['row']} seed {ra['seed']} and {rb['row']} seed {rb['seed']} were measured on "
                              "different held-out frames; pair only results of one held-out recording")
         diff = np.asarray(pa["flow_matching_loss"]) - np.asarray(pb["flow_matching_loss"])
-        per_seed[ra["seed"]] = ambiguous_per_episode(diff, pa)
+        per_seed[ra["seed"]] = primary_per_episode(diff, pa)
     if not per_seed:
         return None
     means = [m for m, _ in per_seed.values()]
@@ -296,7 +344,7 @@ def paired_difference(results_a: list[dict], results_b: list[dict]) -> dict | No
 
 
 def comparison_table(done: list[dict]) -> str:
-    lines = ["| A − B, FM loss on the ambiguous frames | seeds | across seeds (95 %) | per seed (95 % across episodes) |",
+    lines = ["| A − B, FM loss on the primary frames | seeds | across seeds (95 %) | per seed (95 % across episodes) |",
              "|---|---|---|---|"]
     for a_row, b_row in COMPARISONS:
         d = paired_difference([r for r in done if r["row"] == a_row], [r for r in done if r["row"] == b_row])
@@ -323,6 +371,12 @@ def pct(values) -> str:
     return "{:+.1f} ± {:.1f} %".format(*t_interval(v))
 
 
+def primary_split(heldout: dict) -> dict:
+    """The held-out split a result is judged on: ``primary`` (ambiguous and scored); a result of the task before
+    the pre-roll has only ``ambiguous``."""
+    return heldout["primary"] if "primary" in heldout else heldout["ambiguous"]
+
+
 def table(root: Path, results: Path | None = None) -> str:
     paths = sorted((root / "runs").glob("*/seed*/done.json"))
     if results is not None and Path(results).is_dir():  # kept results of other machines / sessions
@@ -342,20 +396,27 @@ def table(root: Path, results: Path | None = None) -> str:
                          "time: " + "; ".join(f"{s} steps x batch {b}: {', '.join(str(p) for p in ps[:3])}"
                                               f"{' …' if len(ps) > 3 else ''}" for (s, b), ps in budgets.items()))
     h = done[0]["heldout"]
-    amb, other = h["ambiguous"], h["other"]
+    prim, other = primary_split(h), h["other"]
+    episodes = len(set(h["per_frame"]["episode"]))
+    sampler = prim.get("sampler_error_bound")
     lines = [
-        f"Held-out: {amb['frames']} ambiguous + {other['frames']} other frames, the same noise and time per frame for "
-        f"every model. Single-frame bound on the ambiguous frames (normalized action units): flow-matching loss "
-        f"{amb['flow_matching_bound']:.4f} (the Bayes-optimal single-frame velocity), squared chunk error "
-        f"{amb['mse_bound']:.4f} for the best point prediction, {2 * amb['mse_bound']:.4f} for a perfect single-frame "
-        "sampler; on the other frames all three are 0.", "",
-        "| row | seeds | FM loss, ambiguous | per seed (below the bound) | minus the bound, per seed (95 % across "
-        "episodes) | FM loss, other | sampled chunk error, ambiguous | removed | swapped | other episode | "
-        "EPE t-8 / zero px | success (Wilson 95 %) | train min |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        f"Held-out: {episodes} episodes, {prim['frames']} primary frames (ambiguous, full history for every twin) + "
+        f"{other['frames']} other scored frames"
+        + (f" + {h['pre_roll']['frames']} pre-roll frames" if "pre_roll" in h else "")
+        + f", {h.get('noise_draws', 1)} noise/time draw(s) per frame, the same for every model. Single-frame bounds "
+        f"on the primary frames (normalized action units): flow-matching loss {prim['flow_matching_bound']:.4f} (the "
+        f"Bayes-optimal single-frame velocity at the same draws), squared chunk error {prim['mse_bound']:.4f} for "
+        "the best point prediction"
+        + (f", {sampler:.4f} for the perfect single-frame sampler (its Euler run from the same noise)"
+           if sampler is not None else "") + "; on the other frames all are 0.", "",
+        "| row | seeds | FM loss, primary | per seed (below the bound) | minus the bound, per seed (95 % across "
+        "episodes) | minus the bound, across seeds (95 %) | FM loss, other | FM loss, pre-roll | sampled chunk "
+        "error, primary | removed | swapped | other episode | EPE t-8 / zero px | replans the right way | "
+        "success (Wilson 95 %) | train min |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in ROWS:
-        rs = [d for d in done if d["row"] == row]
+        rs = sorted((d for d in done if d["row"] == row), key=lambda r: r["seed"])
         if not rs:
             continue
         diag = lambda c: pct([r["diagnose"][c]["rel"] for r in rs if c in r["diagnose"]])  # noqa: E731
@@ -364,17 +425,21 @@ def table(root: Path, results: Path | None = None) -> str:
         lo, hi = wilson_interval(k, n)
         epe_s = (f"{np.mean([e[next(iter(e))]['model'] for e in epe]):.1f} / "
                  f"{np.mean([e[next(iter(e))]['zero'] for e in epe]):.1f}") if epe else "–"
-        rs = sorted(rs, key=lambda r: r["seed"])
-        amb_fm = [r["heldout"]["ambiguous"]["flow_matching_loss"] for r in rs]
-        below = sum(v < amb["flow_matching_bound"] for v in amb_fm)
+        prim_fm = [primary_split(r["heldout"])["flow_matching_loss"] for r in rs]
+        below = sum(v < prim["flow_matching_bound"] for v in prim_fm)
         excess = [bound_excess(r["heldout"]) for r in rs]
         excess_s = " / ".join("–" if e is None else f"{e[0]:+.4f} ± {e[1]:.4f}" for e in excess)
+        means = [e[0] for e in excess if e is not None]
+        across = "{:+.4f} ± {:.4f}".format(*t_interval(means)) if len(means) > 1 else "–"
+        pre = [r["heldout"]["pre_roll"]["flow_matching_loss"] for r in rs if "pre_roll" in r["heldout"]]
+        replans = [r["eval"]["replans"] for r in rs if "replans" in r["eval"]]
+        right = (f"{sum(p['right_way'] for p in replans)}/{sum(p['replans'] for p in replans)}" if replans else "–")
         lines.append(
-            f"| {row} | {len(rs)} | {interval(amb_fm)} | "
-            f"{' / '.join(f'{v:.4f}' for v in amb_fm)} ({below}/{len(rs)}) | {excess_s} | "
-            f"{interval([r['heldout']['other']['flow_matching_loss'] for r in rs])} | "
-            f"{interval([r['heldout']['ambiguous']['sampled_error'] for r in rs])} | {diag('removed')} | "
-            f"{diag('swapped')} | {diag('other_episode')} | {epe_s} | {k}/{n} [{lo:.2f}, {hi:.2f}] | "
+            f"| {row} | {len(rs)} | {interval(prim_fm)} | "
+            f"{' / '.join(f'{v:.4f}' for v in prim_fm)} ({below}/{len(rs)}) | {excess_s} | {across} | "
+            f"{interval([r['heldout']['other']['flow_matching_loss'] for r in rs])} | {interval(pre) if pre else '–'} | "
+            f"{interval([primary_split(r['heldout'])['sampled_error'] for r in rs])} | {diag('removed')} | "
+            f"{diag('swapped')} | {diag('other_episode')} | {epe_s} | {right} | {k}/{n} [{lo:.2f}, {hi:.2f}] | "
             f"{np.mean([r['seconds']['train_s'] for r in rs]) / 60:.1f} |")
     compared = comparison_table(done)
     if compared:
@@ -506,6 +571,8 @@ def main(argv=None):
     p.add_argument("--nice", type=int, default=10)
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--table", action="store_true", help="print the table of finished row-seeds and stop")
+    p.add_argument("--train-only", action="store_true",
+                   help="train (or resume) every row-seed and stop; a later run without it measures them")
     p.add_argument("--picture", type=Path, default=None,
                    help="draw one ambiguous moment with the seed-0 pi05 and queries_l1 models to this PNG and stop")
     a = p.parse_args(argv)
@@ -516,11 +583,16 @@ def main(argv=None):
     if a.picture:
         print(picture(root, a.picture))
         return None
-    prepare_data(root, a)
+    if not a.train_only:
+        prepare_data(root, a)
+    elif not (root / "data" / "train" / "temporal_flow").is_dir():
+        raise SystemExit(f"--train-only: no labelled training recording at {root / 'data' / 'train'} yet")
     seeds = a.only_seeds if a.only_seeds is not None else range(a.seeds)
     order = [(row, seed) for seed in seeds for row in a.rows]  # every row's seed 0 first
     with ThreadPoolExecutor(max_workers=a.jobs) as pool:
         results = list(pool.map(lambda rs: row_seed(root, rs[0], rs[1], a), order))
+    if a.train_only:
+        return results
     text = table(root, a.results or None)
     (root / "table.md").write_text(text + "\n")
     print(text)

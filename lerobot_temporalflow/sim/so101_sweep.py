@@ -5,7 +5,8 @@
     lerobot-eval --policy.path=CKPT --env.type=so101_sweep --eval.n_episodes=10 --eval.batch_size=1
 
 The arm holds a posture drawn per episode (shoulder lift, elbow, wrist flex and roll, jaw) and swings its shoulder
-pan from the left end to the right end and back, ``N_STROKES`` strokes of ``STROKE_FRAMES`` frames each, on a
+pan from one end to the other and back: a pre-roll stroke from the right end to the left end, then ``N_STROKES``
+scored strokes (right, left, ...), ``STROKE_FRAMES`` frames each, on a
 cosine profile (zero speed at the ends, no saturation). Every pan angle strictly between the ends is passed going
 right and going left, so those frames show the same image and the same ``observation.state`` (joint positions only,
 what LeRobot's real SO-101 follower reports) while their action chunks go opposite ways. The direction is in the
@@ -14,12 +15,14 @@ robot's motion over the last 8 and 15 frames, which the flow labels see; nothing
 The env is kinematic: an action is the six joint targets (radians, JOINT_NAMES order, LeRobot's SO-101 action
 layout), and the arm reaches them within one tick up to ``MAX_JOINT_STEP`` per joint, so a pose is exactly the
 commanded one and twin frames are bitwise equal. Frames are rendered from so101_env's decimated twin of the pick
-scene (the block sits still at its place). Success: the pan reaches the two ends alternately ``N_STROKES`` times,
-starting from the left end.
+scene (the block sits still at its place). Success: the pan reaches the two ends alternately ``TOTAL_STROKES`` times,
+starting from the right end (the left end first). Only frames after the pre-roll are scored (``labels.scored``):
+every one of them has its t-15 and t-8 frames, so a padded history slot (which only the pre-roll has) says nothing
+about a scored frame's direction.
 
 The recorder stores, outside ``observation.*`` (no policy reads them): the joint angles for the labels
 (``labels.joint_pos``), the stroke, the pose index along the stroke profile, the direction, and ``labels.ambiguous``:
-1 where the same pose occurs in the episode with the opposite direction. ``single_frame_bound`` proves the
+1 where the same pose occurs in the episode with the opposite direction, and ``labels.scored``. ``single_frame_bound`` proves the
 ambiguity from the recorded data alone: it groups frames by their exact image and state bytes and measures the
 spread of the action chunks within each group, which no function of one frame can go below.
 """
@@ -53,14 +56,22 @@ FPS = 10
 IMAGE_SIZE = 128
 CAMERA_KEY = f"observation.images.{CAMERA}"
 STROKE_FRAMES = 20  # one end to the other: 2 s at 10 fps; t-8 and t-15 lie inside the current or the last stroke
-N_STROKES = 4
+N_STROKES = 4  # the scored strokes: left end -> right -> left -> right -> left
+# A pre-roll stroke (right end -> left end) before the scored ones. Its frames are recorded and trained on but never
+# scored: they are the only frames whose t-15 / t-8 slots are padded, so no scored frame (nor its twin) can be told
+# apart by the padding pattern instead of the motion (at t < 15 a padded t-15 only ever occurred in the first
+# stroke, which always went the same way).
+PRE_ROLL_STROKES = 1
+PRE_ROLL_FRAMES = PRE_ROLL_STROKES * STROKE_FRAMES  # >= 15, the longest history offset
+TOTAL_STROKES = PRE_ROLL_STROKES + N_STROKES
 PAN_END = 0.7  # radians either side of straight ahead: the arm stays in the front camera's view
+START_PAN = PAN_END if PRE_ROLL_STROKES % 2 else -PAN_END  # so that the scored strokes start at the left end
 END_TOLERANCE = 0.05  # radians: an end counts as reached within this
 MAX_JOINT_STEP = 0.25  # radians per tick (the profile's peak is PAN_END * pi / STROKE_FRAMES = 0.11)
 # Per-episode posture of the joints that hold still: uniform in these ranges (radians), JOINT_NAMES[1:] order.
 POSTURE_LOW = np.array([-0.4, -0.4, -0.4, -0.3, 0.0])
 POSTURE_HIGH = np.array([0.4, 0.4, 0.4, 0.3, 0.5])
-EPISODE_LENGTH = N_STROKES * STROKE_FRAMES + 40  # lerobot-eval's budget: the demos need N_STROKES * STROKE_FRAMES
+EPISODE_LENGTH = TOTAL_STROKES * STROKE_FRAMES + 40  # lerobot-eval's budget: the demos need TOTAL_STROKES * STROKE_FRAMES
 RECORDING_META = "meta/so101_sweep_recording.json"
 ACTION_NAMES = [f"{j}.pos" for j in JOINT_NAMES]
 STATE_NAMES = [f"{j}.pos" for j in JOINT_NAMES]
@@ -74,13 +85,14 @@ def pan_profile(stroke_frames: int = STROKE_FRAMES) -> np.ndarray:
 
 
 def pose_index(t: int, stroke_frames: int = STROKE_FRAMES) -> tuple[int, int, int]:
-    """(stroke, index k into pan_profile, direction +1 right / -1 left) of frame t."""
+    """(stroke, index k into pan_profile, direction +1 right / -1 left) of frame t; stroke 0 is the pre-roll."""
     stroke, s = divmod(int(t), stroke_frames)
-    right = stroke % 2 == 0
+    right = (stroke + PRE_ROLL_STROKES) % 2 == 0
     return stroke, (s if right else stroke_frames - s), (1 if right else -1)
 
 
-def scripted_joints(posture: np.ndarray, n_strokes: int = N_STROKES, stroke_frames: int = STROKE_FRAMES) -> np.ndarray:
+def scripted_joints(posture: np.ndarray, n_strokes: int = TOTAL_STROKES,
+                    stroke_frames: int = STROKE_FRAMES) -> np.ndarray:
     """(n_strokes * stroke_frames + 1, 6) joint positions of a whole demonstration: frame t's pose, the last row the
     final pose. The action of frame t is row t + 1."""
     profile = pan_profile(stroke_frames)
@@ -98,7 +110,7 @@ class SO101SweepEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": FPS}
 
     def __init__(self, observation_height: int = IMAGE_SIZE, observation_width: int = IMAGE_SIZE,
-                 render_mode: str = "rgb_array"):
+                 render_mode: str = "rgb_array", rollout_log: str | None = None):
         import mujoco
 
         from lerobot_temporalflow.sim.so101_env import render_twin_model
@@ -123,28 +135,52 @@ class SO101SweepEnv(gym.Env):
         self.q = np.zeros(len(JOINT_NAMES))
         self.posture = np.zeros(len(JOINT_NAMES) - 1)
         self.ends_reached = 0
+        # rollout_log: a JSON-lines file each finished episode is appended to (per step: the pan before the step, the
+        # commanded pan, the end to reach next), read by replan_directions; written at the next reset and at close.
+        self.rollout_log = Path(rollout_log) if rollout_log else None
+        self._trace: dict | None = None
 
     # ---------------------------------------------------------------------------------------------- gym API
     def reset(self, seed=None, options=None):
         super().reset(seed=seed)
         self.posture = self.np_random.uniform(POSTURE_LOW, POSTURE_HIGH)
-        self.q = np.concatenate([[-PAN_END], self.posture])
+        self.q = np.concatenate([[START_PAN], self.posture])
         self.ends_reached = 0
+        self._flush_trace()
+        if self.rollout_log is not None:
+            self._trace = {"seed": None if seed is None else int(seed), "posture": self.posture.tolist(), "pan": [],
+                           "target_pan": [], "next_end": [], "success": False}
         return self._observation(), {"is_success": False, "ends_reached": 0}
+
+    def _flush_trace(self):
+        if self._trace is not None and self._trace["pan"]:
+            self.rollout_log.parent.mkdir(parents=True, exist_ok=True)
+            with open(self.rollout_log, "a") as f:
+                f.write(json.dumps(self._trace) + "\n")
+        self._trace = None
 
     def step(self, action):
         target = np.asarray(action, dtype=np.float64).reshape(len(JOINT_NAMES))
+        if self._trace is not None:
+            self._trace["pan"].append(float(self.q[0]))
+            self._trace["target_pan"].append(float(target[0]))
+            self._trace["next_end"].append(self.next_end())
         move = target - self.q
         # a reachable target is taken as is (q + (target - q) is not target in floating point)
         reached = np.where(np.abs(move) <= MAX_JOINT_STEP, target, self.q + np.clip(move, -MAX_JOINT_STEP,
                                                                                     MAX_JOINT_STEP))
         self.q = np.clip(reached, self.joint_low.astype(np.float64), self.joint_high.astype(np.float64))
-        next_end = PAN_END if self.ends_reached % 2 == 0 else -PAN_END  # right first, then alternating
-        if abs(self.q[0] - next_end) <= END_TOLERANCE:
+        if abs(self.q[0] - self.next_end()) <= END_TOLERANCE:
             self.ends_reached += 1
-        success = self.ends_reached >= N_STROKES
+        success = self.ends_reached >= TOTAL_STROKES
+        if self._trace is not None:
+            self._trace["success"] = bool(success)
         return self._observation(), float(success), success, False, {"is_success": success,
                                                                        "ends_reached": self.ends_reached}
+
+    def next_end(self) -> float:
+        """The end the pan must reach next: the one opposite the start first, then alternating."""
+        return -START_PAN if self.ends_reached % 2 == 0 else START_PAN
 
     def _observation(self) -> dict:
         return {"pixels": {CAMERA: self.render()}, "agent_pos": self.q.astype(np.float32)}
@@ -163,6 +199,7 @@ class SO101SweepEnv(gym.Env):
         return self._renderer.render()
 
     def close(self):
+        self._flush_trace()
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
@@ -182,6 +219,8 @@ class SO101SweepEnvConfig(EnvConfig):
     episode_length: int = EPISODE_LENGTH
     observation_height: int = IMAGE_SIZE
     observation_width: int = IMAGE_SIZE
+    # a JSON-lines file every finished episode's pan trace is appended to (replan_directions reads it); "" for none
+    rollout_log: str = ""
     features: dict[str, PolicyFeature] = field(
         default_factory=lambda: {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(len(JOINT_NAMES),)),
@@ -198,8 +237,8 @@ class SO101SweepEnvConfig(EnvConfig):
             raise ValueError(
                 f"observation_height/width must be positive, got {self.observation_height}x{self.observation_width}"
             )
-        if self.episode_length < N_STROKES * STROKE_FRAMES:
-            raise ValueError(f"episode_length={self.episode_length}: the sweep needs {N_STROKES * STROKE_FRAMES} "
+        if self.episode_length < TOTAL_STROKES * STROKE_FRAMES:
+            raise ValueError(f"episode_length={self.episode_length}: the sweep needs {TOTAL_STROKES * STROKE_FRAMES} "
                              "steps at the demonstrations' speed")
         self.features[f"pixels/{CAMERA}"] = PolicyFeature(
             type=FeatureType.VISUAL, shape=(self.observation_height, self.observation_width, 3)
@@ -215,8 +254,11 @@ class SO101SweepEnvConfig(EnvConfig):
 
     @property
     def gym_kwargs(self) -> dict:
-        return {"observation_height": self.observation_height, "observation_width": self.observation_width,
-                "max_episode_steps": self.episode_length}
+        kwargs = {"observation_height": self.observation_height, "observation_width": self.observation_width,
+                  "max_episode_steps": self.episode_length}
+        if self.rollout_log:
+            kwargs["rollout_log"] = self.rollout_log
+        return kwargs
 
 
 # ----------------------------------------------------------------------------------------------- recording
@@ -229,6 +271,7 @@ def dataset_features(height: int = IMAGE_SIZE, width: int = IMAGE_SIZE) -> dict:
         "labels.pose_index": {"dtype": "int64", "shape": (1,), "names": ["k"]},
         "labels.direction": {"dtype": "int64", "shape": (1,), "names": ["direction"]},
         "labels.ambiguous": {"dtype": "int64", "shape": (1,), "names": ["ambiguous"]},
+        "labels.scored": {"dtype": "int64", "shape": (1,), "names": ["scored"]},
     }
 
 
@@ -268,6 +311,7 @@ def scripted_episode(env: SO101SweepEnv, seed: int) -> list[dict]:
             "labels.pose_index": np.array([k], dtype=np.int64),
             "labels.direction": np.array([direction], dtype=np.int64),
             "labels.ambiguous": np.array([int(len(directions_at[k]) > 1)], dtype=np.int64),
+            "labels.scored": np.array([int(t >= PRE_ROLL_FRAMES)], dtype=np.int64),
         })
         obs, _, _, _, info = env.step(joints[t + 1])  # the env counts an end within END_TOLERANCE: it may end early
     if not info["is_success"]:
@@ -320,7 +364,8 @@ def record_sweep_dataset(root, num_episodes: int, seed: int = 0, *, image_size: 
         report = SweepRecording(str(root), num_episodes, frames_total, ambiguous, time.perf_counter() - t0, seeds)
         meta = {"report": asdict(report),
                 "env": {"gym_id": GYM_ID, "env_type": ENV_TYPE, "fps": FPS, "image_size": image_size, "task": TASK,
-                        "stroke_frames": STROKE_FRAMES, "n_strokes": N_STROKES, "pan_end": PAN_END},
+                        "stroke_frames": STROKE_FRAMES, "n_strokes": N_STROKES, "pre_roll_strokes": PRE_ROLL_STROKES,
+                        "pan_end": PAN_END},
                 "calibration": {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in calib.items()},
                 "joint_names": list(JOINT_NAMES)}
         (tmp / RECORDING_META).write_text(json.dumps(meta, indent=1))
@@ -342,57 +387,106 @@ def observation_key(image: np.ndarray, state: np.ndarray) -> bytes:
     return hashlib.sha1(np.ascontiguousarray(image).tobytes() + np.ascontiguousarray(state).tobytes()).digest()
 
 
-def twin_groups(keys: list[bytes]) -> list[np.ndarray]:
-    """Indices of the frames that share an observation key, for every key held by two frames or more."""
+def twin_groups(keys: list[bytes], include: np.ndarray | None = None) -> list[np.ndarray]:
+    """Indices of the frames that share an observation key, for every key held by two frames or more; with
+    ``include`` (N,) bool, among those frames only (the scored ones: the distribution a bound is taken over)."""
     groups: dict[bytes, list[int]] = {}
     for i, k in enumerate(keys):
-        groups.setdefault(k, []).append(i)
+        if include is None or include[i]:
+            groups.setdefault(k, []).append(i)
     return [np.asarray(g) for g in groups.values() if len(g) > 1]
 
 
+def _member_weights(valid: np.ndarray, n_dims: int) -> np.ndarray:
+    """(G, chunk) weight of each member's chunk step in the sum of the members' losses: pi0.5 averages a frame's
+    squared error over its own valid elements (lerobot.policies.pi05.modeling_pi05._reduce_training_rtc_loss), so a
+    step counts valid / (n_valid * A); a padded step (past the episode's end) counts 0."""
+    v = valid.astype(np.float64)
+    return v / np.maximum(v.sum(1, keepdims=True) * n_dims, 1)
+
+
 def within_group_error(targets: np.ndarray, valid: np.ndarray, groups: list[np.ndarray]) -> np.ndarray:
-    """Per frame of each group: the squared error of the group's mean target, per valid element (the best any
-    function of the shared observation can do on that group: the mean minimises the squared error). targets (N,
-    ...) and valid (N, ...) broadcastable; returns (N,) with NaN for frames in no group."""
+    """Per frame of each group: the squared error of the best point prediction for the group, per valid element
+    (what no function of the shared observation can go below). The minimiser of the group's summed per-frame errors
+    is, per step, the mean of the members' targets weighted by _member_weights, so members whose chunk is padded at a
+    step do not pull it. targets (N, chunk, A), valid (N, chunk); returns (N,) with NaN for frames in no group."""
     out = np.full(len(targets), np.nan)
     for g in groups:
-        w = np.broadcast_to(valid[g], targets[g].shape).astype(np.float64)
-        mean = (targets[g] * w).sum(0) / np.maximum(w.sum(0), 1e-12)  # element-wise over the group's valid entries
-        err = ((targets[g] - mean) ** 2 * w).reshape(len(g), -1).sum(1) / np.maximum(w.reshape(len(g), -1).sum(1), 1)
-        out[g] = err
+        a = targets[g].astype(np.float64)  # (G, chunk, A)
+        w = _member_weights(valid[g], a.shape[-1])  # (G, chunk)
+        mean = (w[..., None] * a).sum(0) / np.maximum(w.sum(0), 1e-300)[:, None]  # (chunk, A)
+        out[g] = (w[..., None] * (a - mean) ** 2).reshape(len(g), -1).sum(1)
     return out
+
+
+def bayes_velocity(x: np.ndarray, t: float, members: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """The Bayes-optimal single-frame velocity E[u | x, t, group] under pi0.5's flow-matching loss
+    (lerobot.policies.common.flow_matching, NOISE_AT_ONE: x = t eps + (1 - t) a, u = eps - a, eps ~ N(0, I)).
+
+    The posterior over the group's members uses the whole noisy chunk (the model sees all of x, padded steps too);
+    the velocity at each step is the posterior mean of u_j weighted by _member_weights, because only the member's
+    valid steps enter its loss. x (chunk, A), members (G, chunk, A), valid (G, chunk); returns (chunk, A)."""
+    eps = (x[None] - (1 - t) * members) / t  # (G, chunk, A): the noise each member would need
+    log_p = -0.5 * (eps ** 2).reshape(len(members), -1).sum(1)
+    p = np.exp(log_p - log_p.max())
+    w = p[:, None] * _member_weights(valid, members.shape[-1])  # (G, chunk)
+    u = eps - members
+    weighted = (w[..., None] * u).sum(0) / np.maximum(w.sum(0), 1e-300)[:, None]
+    plain = np.tensordot(p / p.sum(), u, axes=1)  # a step no member counts: the unweighted posterior mean
+    return np.where((w.sum(0) > 0)[:, None], weighted, plain)
+
+
+def flow_matching_loss(u: np.ndarray, v: np.ndarray, valid: np.ndarray) -> float:
+    """pi0.5's per-frame loss: the mean of (u - v)^2 over the frame's valid steps and every action dimension."""
+    return float(((u - v) ** 2 * valid[:, None]).sum() / max(valid.sum() * u.shape[-1], 1))
 
 
 def flow_matching_bound(targets: np.ndarray, noise: np.ndarray, time: np.ndarray, valid: np.ndarray,
                         groups: list[np.ndarray]) -> np.ndarray:
-    """Per frame: the flow-matching loss of the Bayes-optimal single-frame velocity at that frame's noise and time.
-
-    pi0.5's objective (lerobot.policies.common.flow_matching, NOISE_AT_ONE): x = t eps + (1 - t) a, target
-    u = eps - a, loss = mean over valid elements of (u - v(x, t, o))^2. A policy that sees only o cannot tell the
-    members of o's twin group apart; the best velocity it can output is E[u | x, t, group], the average of
-    eps_j - a_j over the members a_j weighted by the posterior of eps_j = (x - (1 - t) a_j) / t under eps ~ N(0, I)
-    (the members as they occur in the data). Its loss lower-bounds any single-frame policy's on average over noise;
-    it is 0 for a frame in no group (its velocity is determined). targets (N, chunk, A) in the policy's normalized
-    units, noise (N, chunk, A) and time (N,) the draws the models are evaluated with, valid (N, chunk)."""
+    """Per frame: the flow-matching loss of the Bayes-optimal single-frame velocity (bayes_velocity) at that frame's
+    noise and time. A policy that sees only the frame cannot tell the members of its twin group apart; on average
+    over the draws no single-frame policy's loss goes below this. It is 0 for a frame in no group (its velocity is
+    determined). targets (N, chunk, A) in the policy's normalized units, noise (N, chunk, A) and time (N,) the draws
+    the models are evaluated with, valid (N, chunk)."""
     out = np.zeros(len(targets))
     for g in groups:
         a = targets[g].astype(np.float64)  # (G, chunk, A)
         for m, i in enumerate(g):
             t = float(time[i])
             x = t * noise[i] + (1 - t) * a[m]
-            eps = (x[None] - (1 - t) * a) / t  # (G, chunk, A): the noise each member would need
-            log_w = -0.5 * (eps ** 2).reshape(len(g), -1).sum(1)
-            w = np.exp(log_w - log_w.max())
-            w /= w.sum()
-            expected = np.tensordot(w, eps - a, axes=1)  # E[u | x, t, group], (chunk, A)
-            err = (noise[i] - a[m] - expected) ** 2 * valid[i][:, None]
-            out[i] = err.sum() / (valid[i].sum() * a.shape[-1])
+            out[i] = flow_matching_loss(noise[i] - a[m], bayes_velocity(x, t, a, valid[g]), valid[i])
+    return out
+
+
+def bayes_sample(noise: np.ndarray, members: np.ndarray, valid: np.ndarray, num_steps: int) -> np.ndarray:
+    """The chunk the perfect single-frame policy samples from ``noise`` (chunk, A): LeRobot's own Euler integration
+    (lerobot.policies.common.flow_matching.euler_integrate, pi0.5's schedule) of bayes_velocity."""
+    import torch
+    from lerobot.policies.common.flow_matching import euler_integrate
+
+    def velocity(x_t, time):  # (1, chunk, A), (1,)
+        v = bayes_velocity(x_t[0].double().numpy(), float(time[0]), members, valid)
+        return torch.from_numpy(v).to(x_t.dtype)[None]
+
+    return euler_integrate(velocity, torch.from_numpy(np.asarray(noise, np.float64))[None], num_steps)[0].numpy()
+
+
+def sampler_error(targets: np.ndarray, noise: np.ndarray, valid: np.ndarray, groups: list[np.ndarray],
+                  num_steps: int) -> np.ndarray:
+    """Per frame of each group: the squared error (per valid element) of bayes_sample from the frame's own noise
+    against its recorded chunk: what a perfect single-frame sampler reaches with ``num_steps`` Euler steps, measured
+    by running it. NaN for frames in no group."""
+    out = np.full(len(targets), np.nan)
+    for g in groups:
+        a = targets[g].astype(np.float64)
+        for m, i in enumerate(g):
+            out[i] = flow_matching_loss(bayes_sample(noise[i], a, valid[g], num_steps), a[m], valid[i])
     return out
 
 
 def load_frames(root, chunk_size: int = 16) -> dict:
     """A recording read back from the dataset: ``keys`` (observation_key per frame), ``flags`` (labels.ambiguous),
-    ``episode``, ``chunks`` (N, chunk, A) and ``valid`` (N, chunk) as LeRobot builds action chunks (the episode's last
+    ``scored`` (labels.scored: after the pre-roll), ``episode``, ``chunks`` (N, chunk, A) and ``valid`` (N, chunk) as LeRobot builds action chunks (the episode's last
     action repeated past its end, marked invalid), ``states`` (N, S), ``pose_index`` and ``direction`` (N,)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -409,6 +503,7 @@ def load_frames(root, chunk_size: int = 16) -> dict:
     return {
         "keys": [observation_key(np.asarray(ds[i][CAMERA_KEY]), states[i]) for i in range(len(ds))],
         "flags": np.asarray(hf["labels.ambiguous"]).reshape(-1).astype(bool),
+        "scored": np.asarray(hf["labels.scored"]).reshape(-1).astype(bool),
         "episode": episode,
         "chunks": actions[np.minimum(idx, ends[:, None])],  # (N, chunk, A)
         "valid": idx <= ends[:, None],
@@ -425,18 +520,22 @@ def _chunk_error(pred: np.ndarray, target: np.ndarray, valid: np.ndarray) -> np.
 
 
 def phase_policy_error(train: dict, test: dict, normalize, with_direction: bool) -> np.ndarray:
-    """A policy fitted on ``train`` that predicts a chunk as the current joint positions plus the mean offset the
+    """A policy fitted on the scored frames of ``train`` that predicts a chunk as the current joint positions plus the mean offset the
     demonstrations take from them at the same phase: the pose index alone (what one frame shows) or the pose index
     and the direction of motion (the true phase). Per test frame: its squared chunk error, normalized units."""
     def phase(d):
         return list(zip(d["pose_index"], d["direction"])) if with_direction else [(k,) for k in d["pose_index"]]
 
     sums: dict[tuple, list[np.ndarray]] = {}
-    for p, chunk, state, valid in zip(phase(train), train["chunks"], train["states"], train["valid"], strict=True):
+    weights = _member_weights(train["valid"], train["chunks"].shape[-1])  # as the bound weighs a member's steps
+    for p, chunk, state, w, scored in zip(phase(train), train["chunks"], train["states"], weights, train["scored"],
+                                          strict=True):
+        if not scored:
+            continue
         acc = sums.setdefault(p, [0.0, 0.0])
-        acc[0] = acc[0] + (chunk - state[None]) * valid[:, None]  # padded steps (past the episode's end) left out
-        acc[1] = acc[1] + valid[:, None]
-    mean_offset = {p: total / np.maximum(count, 1) for p, (total, count) in sums.items()}
+        acc[0] = acc[0] + (chunk - state[None]) * w[:, None]  # padded steps (past the episode's end) left out
+        acc[1] = acc[1] + w[:, None]
+    mean_offset = {p: total / np.maximum(count, 1e-300) for p, (total, count) in sums.items()}
     pred = np.stack([state[None] + mean_offset[p] for p, state in zip(phase(test), test["states"], strict=True)])
     return _chunk_error(normalize(pred), normalize(test["chunks"]), test["valid"])
 
@@ -444,8 +543,9 @@ def phase_policy_error(train: dict, test: dict, normalize, with_direction: bool)
 def single_frame_bound(root, train_root=None, normalize=None, chunk_size: int = 16, frames: dict | None = None) -> dict:
     """The ambiguity of a recording, computed from its frames.
 
-    - ``bound``: mean over the flagged frames of the within-group squared error (within_group_error over groups of
-      byte-identical image + state): no single-frame policy's expected squared chunk error goes below it;
+    - ``bound``: mean over the flagged scored frames of the within-group squared error (within_group_error over
+      groups of byte-identical image + state among the scored frames): no single-frame policy's expected squared
+      chunk error on the scored frames goes below it;
     - ``twin_pairs``: frame pairs with the same image and state whose chunks differ;
     - with ``train_root``: phase_policy_error fitted on that recording, given the pose index alone (a single-frame
       policy: it cannot beat the bound) and given the true phase, pose index and direction (it should reach ~0).
@@ -453,9 +553,9 @@ def single_frame_bound(root, train_root=None, normalize=None, chunk_size: int = 
     are in the units of the policy's loss); None: radians. ``frames``: ``root`` already read by load_frames."""
     norm = normalize or (lambda a: a)
     test = frames if frames is not None else load_frames(root, chunk_size)
-    flags, chunks = test["flags"], test["chunks"]
-    groups = twin_groups(test["keys"])
-    err = within_group_error(norm(chunks), test["valid"][..., None], groups)
+    flags, chunks = test["flags"] & test["scored"], test["chunks"]
+    groups = twin_groups(test["keys"], test["scored"])
+    err = within_group_error(norm(chunks), test["valid"], groups)
     differing = sum(1 for g in groups for a in range(len(g)) for b in range(a + 1, len(g))
                     if not np.array_equal(chunks[g[a]], chunks[g[b]]))
     out = {"frames": len(chunks), "flagged": int(flags.sum()), "groups": len(groups), "twin_pairs": differing,
@@ -468,6 +568,116 @@ def single_frame_bound(root, train_root=None, normalize=None, chunk_size: int = 
             out[f"phase_policy_{name}"] = float(e[flags].mean())
             out[f"phase_policy_{name}_other"] = float(e[~flags].mean()) if (~flags).any() else float("nan")
     return out
+
+
+# ----------------------------------------------------------------------------------------------- closed loop
+def replan_directions(rollout_log, n_action_steps: int, stroke_frames: int = STROKE_FRAMES) -> dict:
+    """What the policy did at each replan of the rollouts in ``rollout_log`` (SO101SweepEnv's JSON lines): a chunk
+    starts every ``n_action_steps`` steps (LeRobot's action queue). Per replan away from an end (where the frame
+    alone tells the way): ``right_way``, whether the chunk's first commanded pan moves toward the end the task needs
+    next; and, where the demonstration would turn inside the chunk, ``turn_offset``: the chunk step at which the
+    commanded pan turns minus the step at which the demonstration from the same pan reaches the end (negative: turns
+    early; the chunk's length when it never turns). Returns the per-replan records and their summary."""
+    profile = pan_profile(stroke_frames)
+    records = []
+    for episode, line in enumerate(Path(rollout_log).read_text().splitlines()):
+        ep = json.loads(line)
+        pan, target, next_end = (np.asarray(ep[k], float) for k in ("pan", "target_pan", "next_end"))
+        for start in range(0, len(pan), n_action_steps):
+            chunk = target[start: start + n_action_steps]
+            here, goal = pan[start], next_end[start]
+            if abs(here - goal) <= END_TOLERANCE or abs(here + goal) <= END_TOLERANCE:
+                continue  # at an end: one way only, no history needed
+            need = np.sign(goal - here)
+            rec = {"episode": episode, "step": start, "pan": float(here), "right_way": bool(np.sign(chunk[0] - here) == need)}
+            # the demonstration from this pan: the profile index nearest to it, then on to the end
+            k = int(np.argmin(np.abs(profile - here)))
+            to_end = (stroke_frames - k) if need > 0 else k  # steps until the demo's pan is at the end
+            if rec["right_way"] and to_end < len(chunk):
+                moves = np.sign(np.diff(np.concatenate([[here], chunk])))  # (chunk,) direction of each step
+                against = np.flatnonzero(moves == -need)
+                turn = int(against[0]) if len(against) else len(chunk)
+                rec["turn_offset"] = turn - to_end
+            records.append(rec)
+    right = [r["right_way"] for r in records]
+    offsets = [r["turn_offset"] for r in records if "turn_offset" in r]
+    return {"replans": len(records), "right_way": int(sum(right)),
+            "turn_offset_mean": float(np.mean(offsets)) if offsets else float("nan"), "turns": len(offsets),
+            "records": records}
+
+
+def single_frame_oracle_success(n_episodes: int, n_action_steps: int = 16, seed: int = 100_000,
+                                 episode_length: int = EPISODE_LENGTH, rollout_log=None) -> dict:
+    """The closed-loop ceiling of any single-frame policy: LeRobot's own evaluation loop
+    (lerobot.scripts.lerobot_eval.eval_policy_all, what lerobot-eval runs) of SingleFrameOracle on
+    ``--env.type=so101_sweep``. Returns ``successes``, ``n`` and the rollouts' replan_directions summary."""
+    import tempfile
+
+    import torch
+    from lerobot.envs.factory import make_env
+    from lerobot.policies.pretrained import PreTrainedPolicy
+    from lerobot.processor import PolicyProcessorPipeline
+    from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
+    from lerobot.scripts.lerobot_eval import eval_policy_all
+
+    from lerobot_temporalflow.configuration_temporalflow import TemporalFlowConfig
+
+    class SingleFrameOracle(PreTrainedPolicy):
+        """The Bayes single-frame sampler, acting: at each replan it finds the demonstration frames whose pose equals
+        the current one (what one frame shows: image and state are a function of the pose) and executes the
+        following ``n_action_steps`` demonstration targets of one of them, drawn uniformly (each frame of the
+        demonstrations equally likely, as in the training data). Away from the ends the draw is the direction."""
+
+        config_class = TemporalFlowConfig
+        name = "so101_sweep_single_frame_oracle"
+
+        def __init__(self):
+            super().__init__(TemporalFlowConfig(n_action_steps=n_action_steps))
+            self.rng = np.random.default_rng(seed)
+            self.pan = scripted_joints(np.zeros(len(JOINT_NAMES) - 1))[:, 0]  # (T + 1,), the same in every episode
+            self.queue: list[np.ndarray] = []
+
+        def reset(self):
+            self.queue = []
+
+        def select_action(self, batch, **kwargs):
+            state = batch["observation.state"][0].double().numpy()  # (6,)
+            if not self.queue:
+                frames = np.flatnonzero(np.abs(self.pan[:-1] - state[0]) < 1e-6)
+                if len(frames) == 0:
+                    raise RuntimeError(f"the oracle's pan {state[0]} is on no demonstration pose")
+                t = int(self.rng.choice(frames))
+                pans = self.pan[np.minimum(np.arange(t + 1, t + 1 + n_action_steps), len(self.pan) - 1)]
+                self.queue = [np.concatenate([[p], state[1:]]) for p in pans]  # the posture held
+            return torch.from_numpy(self.queue.pop(0)).float()[None]  # (1, 6)
+
+        def predict_action_chunk(self, batch, **kwargs):
+            raise NotImplementedError("the oracle acts through select_action")
+
+        def forward(self, batch):
+            raise NotImplementedError("the oracle is not trained")
+
+        def get_optim_params(self):
+            return []
+
+    with tempfile.TemporaryDirectory() as tmp:
+        log = Path(rollout_log) if rollout_log else Path(tmp) / "rollouts.jsonl"
+        cfg = SO101SweepEnvConfig(episode_length=episode_length, rollout_log=str(log))
+        envs = make_env(cfg, n_envs=1)
+        env_pre, env_post = cfg.get_env_processors()
+        identity = PolicyProcessorPipeline(steps=[])
+        post = PolicyProcessorPipeline(steps=[], to_transition=policy_action_to_transition,
+                                       to_output=transition_to_policy_action)
+        try:
+            info = eval_policy_all(envs, SingleFrameOracle(), env_pre, env_post, identity, post, n_episodes,
+                                   start_seed=seed)
+        finally:
+            for tasks in envs.values():
+                for vec in tasks.values():
+                    vec.close()
+        succ = [bool(x) for task in info["per_task"] for x in task["metrics"]["successes"]]
+        replans = replan_directions(log, n_action_steps)
+    return {"successes": sum(succ), "n": len(succ), "replans": {k: v for k, v in replans.items() if k != "records"}}
 
 
 # ----------------------------------------------------------------------------------------------- CLI
