@@ -2,6 +2,7 @@
 
 import logging
 import math
+import numbers
 from dataclasses import dataclass
 
 from lerobot.configs.policies import PreTrainedConfig
@@ -16,6 +17,13 @@ HISTORY_CACHES = ("async", "naive")
 ATTENTION_KERNELS = ("block_sparse", "dense")
 PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"  # pi05's (gated) tokenizer, PI05Config.text_tokenizer_name
 CHAR_TOKENIZER = "lerobot_temporalflow/char-tokenizer"  # built in code, needs no download (tokenization.py)
+
+
+class TemporalFlowConfigError(ValueError):
+    """A TemporalFlowConfig field that cannot work; the message (one line) names the field and what it expects.
+
+    Its own type so that LeRobot's CLIs can show it as one line: draccus replaces any ValueError of a config's
+    __post_init__ with "Couldn't instantiate class ..." (cli_errors.py finds this one under it)."""
 
 
 @PreTrainedConfig.register_subclass("temporalflow")
@@ -80,29 +88,41 @@ class TemporalFlowConfig(PI05Config):
     n_action_steps: int = 16
 
     def __post_init__(self):
-        super().__post_init__()
+        try:
+            super().__post_init__()
+        except TemporalFlowConfigError:
+            raise
+        except ValueError as e:  # pi05's own checks (dtype, variants, memory fields): one line as ours
+            raise TemporalFlowConfigError(" ".join(str(e).split())) from e
         if self.history_mode not in HISTORY_MODES:
-            raise ValueError(f"history_mode={self.history_mode!r}: expected one of {HISTORY_MODES}")
+            raise TemporalFlowConfigError(f"history_mode={self.history_mode!r}: expected one of {HISTORY_MODES}")
         if self.attention_kernel not in ATTENTION_KERNELS:
-            raise ValueError(f"attention_kernel={self.attention_kernel!r}: expected one of {ATTENTION_KERNELS}")
+            raise TemporalFlowConfigError(
+                f"attention_kernel={self.attention_kernel!r}: expected one of {ATTENTION_KERNELS}")
         if self.model_size not in MODEL_SIZES:
-            raise ValueError(f"model_size={self.model_size!r}: expected one of {MODEL_SIZES}")
+            raise TemporalFlowConfigError(f"model_size={self.model_size!r}: expected one of {MODEL_SIZES}")
         self._check_memory_fields()
         if self.history_cache not in HISTORY_CACHES:
-            raise ValueError(f"history_cache={self.history_cache!r}: expected one of {HISTORY_CACHES}")
-        offsets = tuple(int(o) for o in self.history_offsets)
+            raise TemporalFlowConfigError(f"history_cache={self.history_cache!r}: expected one of {HISTORY_CACHES}")
+        # int() would truncate (15.7, 8.2) to (15, 8) silently: frames are counted in whole ticks, so only whole
+        # numbers are offsets (15.0 from a YAML/JSON float is 15)
+        raw = tuple(self.history_offsets)
+        whole = all(isinstance(o, numbers.Integral) and not isinstance(o, bool)
+                    or isinstance(o, float) and o.is_integer() for o in raw)
+        offsets = tuple(int(o) for o in raw) if whole else ()
         if len(offsets) != 2 or offsets[0] <= 0 or offsets[1] <= 0 or offsets[0] <= offsets[1]:
-            raise ValueError(
-                f"history_offsets={self.history_offsets!r}: expected two positive, strictly decreasing frame "
+            raise TemporalFlowConfigError(
+                f"history_offsets={self.history_offsets!r}: expected two positive, strictly decreasing whole frame "
                 "offsets (long, short), e.g. (15, 8)"
             )
         self.history_offsets = offsets
         if self.flow_loss_weight < 0:
-            raise ValueError(f"flow_loss_weight={self.flow_loss_weight}: must be >= 0")
+            raise TemporalFlowConfigError(f"flow_loss_weight={self.flow_loss_weight}: must be >= 0")
         if self.flow_huber_delta <= 0:
-            raise ValueError(f"flow_huber_delta={self.flow_huber_delta}: must be > 0")
+            raise TemporalFlowConfigError(f"flow_huber_delta={self.flow_huber_delta}: must be > 0")
         if self.grad_share_freq < 0:
-            raise ValueError(f"grad_share_freq={self.grad_share_freq}: must be >= 0 (0 turns the measurement off)")
+            raise TemporalFlowConfigError(
+                f"grad_share_freq={self.grad_share_freq}: must be >= 0 (0 turns the measurement off)")
         if self.uses_history and self.n_action_steps != self.history_offsets[0] + 1:
             logging.warning(
                 "n_action_steps=%d but history_offsets=%s assume %d-step chunks (paper: t-15 and t-8 are the start "
@@ -114,7 +134,7 @@ class TemporalFlowConfig(PI05Config):
         if self.tokenizer_name is None:
             self.tokenizer_name = PALIGEMMA_TOKENIZER if self.model_size == "full" else CHAR_TOKENIZER
         if self.history_fps is not None and not self.history_fps > 0:
-            raise ValueError(f"history_fps={self.history_fps}: must be a positive control rate in Hz")
+            raise TemporalFlowConfigError(f"history_fps={self.history_fps}: must be a positive control rate in Hz")
 
     @property
     def counts_frames(self) -> bool:
@@ -152,17 +172,17 @@ class TemporalFlowConfig(PI05Config):
     def _check_memory_fields(self) -> None:
         """history_mode=mem and pi05's MEM fields go together; nothing combines MEM with our history silently."""
         if self.history_mode == "mem" and not self.use_visual_memory:
-            raise ValueError(
+            raise TemporalFlowConfigError(
                 "history_mode='mem' is pi05 with LeRobot's MEM visual memory: set use_visual_memory=true "
                 "(--policy.use_visual_memory=true) with memory_frames / memory_stride, e.g. 3 and 8 for t-16, t-8, t"
             )
         if self.use_visual_memory and self.history_mode != "mem":
-            raise ValueError(
+            raise TemporalFlowConfigError(
                 f"use_visual_memory=true with history_mode={self.history_mode!r}: MEM's visual memory is its own "
                 "baseline row, history_mode='mem'; combining it with the temporal pathway is not supported"
             )
         if self.use_proprioceptive_memory:
-            raise ValueError(
+            raise TemporalFlowConfigError(
                 "use_proprioceptive_memory=true is not supported by temporalflow (state enters as pi05's discretized "
                 "language tokens); history_mode='mem' uses MEM's visual memory only"
             )

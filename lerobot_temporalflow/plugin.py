@@ -1,7 +1,7 @@
 """Registration with LeRobot: the ``temporalflow`` policy type (``--policy.type=temporalflow``), the env types
 ``temporalflow_toy``, ``so101_pickplace`` and ``so101_sweep``, the rollout inference type ``temporalflow_remote``, the dataset hooks
-that load the history camera at its offsets (``dataset_hooks``) and the one-line torchcodec warning
-(``video_backend``).
+that load the history camera at its offsets (``dataset_hooks``), config errors as one CLI line (``cli_errors``) and
+the one-line torchcodec warning (``video_backend``).
 
 LeRobot's CLIs run it through the ``lerobot_policy_temporalflow`` distribution they discover; Python code gets it
 from ``import lerobot_policy_temporalflow``, ``lerobot_temporalflow.register()`` or any of the package's top-level
@@ -29,7 +29,9 @@ def register() -> None:
     from .sim import fake_env, so101_env, so101_sweep  # noqa: F401
 
     dataset_hooks.install()
-    from . import eval_hooks
+    from . import cli_errors, eval_hooks
+
+    cli_errors.install()  # lerobot-train / lerobot-eval: a config check is the last line the user sees
 
     eval_hooks.install()  # lerobot-eval: the env's rate must be the rate the history was trained at
     from . import model_card

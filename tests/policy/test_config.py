@@ -1,11 +1,18 @@
 """TemporalFlowConfig validation, dataset history loading and the augmentation guard."""
 
+import inspect
 import logging
+import os
+import sys
+from pathlib import Path
 
 import pytest
 import torch
 
+from tests.console_script import run_many
 from tests.policy.tiny import HEAD, WRIST, tiny_config, training_batch
+
+VENV_BIN = Path(sys.executable).parent
 
 
 @pytest.mark.parametrize(
@@ -18,11 +25,114 @@ from tests.policy.tiny import HEAD, WRIST, tiny_config, training_batch
         (dict(model_size="huge"), "model_size='huge'"),
         (dict(history_cache="sometimes"), "history_cache='sometimes'"),
         (dict(flow_loss_weight=-1.0), "flow_loss_weight"),
+        (dict(history_offsets=(15.7, 8.2)), r"history_offsets=\(15.7, 8.2\): expected two positive, strictly decreasing "
+                                            "whole frame offsets"),
     ],
 )
 def test_invalid_config_names_the_field(kw, match):
     with pytest.raises(ValueError, match=match):
         tiny_config(**kw)
+
+
+def test_whole_float_offsets_are_frames():
+    """A YAML/JSON 15.0 is frame 15; only a fractional offset (silently truncated before) is refused."""
+    assert tiny_config(history_offsets=(15.0, 8)).history_offsets == (15, 8)
+
+
+# Every check TemporalFlowConfig.__post_init__ runs (pi05's own included, through super()), as a lerobot CLI flag and
+# as the Python field that gives the same value after draccus decodes the flag.
+CONFIG_CHECKS = {
+    "history_mode": ("--policy.history_mode=bogus", dict(history_mode="bogus")),
+    "attention_kernel": ("--policy.attention_kernel=flash", dict(attention_kernel="flash")),
+    "model_size": ("--policy.model_size=huge", dict(model_size="huge")),
+    "mem_needs_visual_memory": ("--policy.history_mode=mem", dict(history_mode="mem")),
+    "visual_memory_needs_mem": ("--policy.use_visual_memory=true", dict(use_visual_memory=True)),
+    "proprioceptive_memory": ("--policy.use_proprioceptive_memory=true", dict(use_proprioceptive_memory=True)),
+    "history_cache": ("--policy.history_cache=sometimes", dict(history_cache="sometimes")),
+    "history_offsets_equal": ("--policy.history_offsets=[8,8]", dict(history_offsets=(8, 8))),
+    "history_offsets_zero": ("--policy.history_offsets=[15,0]", dict(history_offsets=(15, 0))),
+    "flow_loss_weight": ("--policy.flow_loss_weight=-1", dict(flow_loss_weight=-1.0)),
+    "flow_huber_delta": ("--policy.flow_huber_delta=0", dict(flow_huber_delta=0.0)),
+    "grad_share_freq": ("--policy.grad_share_freq=-1", dict(grad_share_freq=-1)),
+    "history_fps": ("--policy.history_fps=0", dict(history_fps=0.0)),
+    "pi05_memory_stride": ("--policy.memory_stride=0", dict(memory_stride=0)),
+}
+
+
+def _expected_line(kw) -> str:
+    from lerobot_temporalflow.configuration_temporalflow import TemporalFlowConfigError
+
+    with pytest.raises(TemporalFlowConfigError) as err:
+        tiny_config(**kw)
+    assert "\n" not in str(err.value)
+    return f"error: {err.value}"
+
+
+def test_the_cli_table_covers_every_check():
+    from lerobot_temporalflow.configuration_temporalflow import TemporalFlowConfig
+
+    source = inspect.getsource(TemporalFlowConfig.__post_init__) + inspect.getsource(
+        TemporalFlowConfig._check_memory_fields)
+    ours = source.count("raise TemporalFlowConfigError(") - 1  # the re-raise of pi05's checks is one row (pi05_memory_stride)
+    assert "raise ValueError" not in source
+    # history_offsets has one raise for three rules (length: draccus itself refuses a 1-tuple for tuple[int, int])
+    assert len(CONFIG_CHECKS) == ours + 1 + 1, (ours, sorted(CONFIG_CHECKS))
+    messages = [_expected_line(kw) for _, kw in CONFIG_CHECKS.values()]
+    assert len(set(messages)) == len(messages)
+
+
+def _cli_env():
+    return {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1",
+            "HF_DATASETS_OFFLINE": "1", "WANDB_MODE": "disabled"}
+
+
+def _checkpoint_config(folder: Path) -> Path:
+    """A checkpoint folder as far as lerobot-eval's parsing reads it: config.json (the checks fire before weights)."""
+    folder.mkdir(parents=True)
+    tiny_config(history_fps=10.0)._save_pretrained(folder)
+    return folder
+
+
+def _assert_one_line_errors(results, expected):
+    for name, (code, output), line in zip(CONFIG_CHECKS, results, expected, strict=True):
+        last = output.strip().splitlines()[-1]
+        assert code != 0 and last == line and "Traceback" not in output, (name, code, output[-2000:])
+
+
+def test_lerobot_train_prints_every_config_check_as_its_last_line(tmp_path):
+    """lerobot-train: draccus used to print only "Couldn't instantiate class TemporalFlowConfig"."""
+    base = ["--policy.type=temporalflow", "--policy.model_size=tiny", "--dataset.repo_id=local/none",
+            f"--output_dir={tmp_path / 'out'}"]
+    argvs = [base + [flag] for flag, _ in CONFIG_CHECKS.values()]
+    results = run_many(VENV_BIN / "lerobot-train", argvs, env=_cli_env(), cwd=tmp_path)
+    _assert_one_line_errors(results, [_expected_line(kw) for _, kw in CONFIG_CHECKS.values()])
+    assert not (tmp_path / "out").exists()
+
+
+def test_lerobot_eval_prints_every_config_check_as_its_last_line(tmp_path):
+    """lerobot-eval parses the checkpoint's config with the --policy.* overrides inside EvalPipelineConfig: it used to
+    end in two chained tracebacks, draccus's last."""
+    ckpt = _checkpoint_config(tmp_path / "ckpt")
+    base = [f"--policy.path={ckpt}", "--env.type=temporalflow_toy", f"--output_dir={tmp_path / 'out'}"]
+    argvs = [base + [flag] for flag, _ in CONFIG_CHECKS.values()]
+    results = run_many(VENV_BIN / "lerobot-eval", argvs, env=_cli_env(), cwd=tmp_path)
+    _assert_one_line_errors(results, [_expected_line(kw) for _, kw in CONFIG_CHECKS.values()])
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("script", ["lerobot-train", "lerobot-eval"])
+def test_the_console_script_itself_prints_the_config_error_last(script, tmp_path):
+    """One check per command as a plain subprocess of the console script (what run_many stands for)."""
+    import subprocess
+
+    ckpt = _checkpoint_config(tmp_path / "ckpt")
+    args = (["--policy.type=temporalflow", "--dataset.repo_id=local/none"] if script == "lerobot-train" else
+            [f"--policy.path={ckpt}", "--env.type=temporalflow_toy"])
+    proc = subprocess.run([str(VENV_BIN / script), *args, "--policy.history_fps=0"], capture_output=True, text=True,
+                          env=_cli_env(), cwd=tmp_path, timeout=600)
+    assert proc.returncode == 1, proc.stderr[-3000:]
+    assert proc.stderr.strip().splitlines()[-1] == _expected_line(dict(history_fps=0.0)), proc.stderr[-3000:]
+    assert "Traceback" not in proc.stderr
 
 
 def test_warns_when_n_action_steps_not_chunk_aligned(caplog):
