@@ -492,13 +492,14 @@ SLOW_S = 1.2  # inside the horizon: 16 actions at 5 Hz = 3.2 s
 
 @pytest.mark.slow
 @pytest.mark.timeout(900)
-def test_server_killed_restarted_slow_then_silent(checkpoint, lab, reference_runner, tmp_path):
+def test_server_killed_then_restarted_slow(checkpoint, lab, reference_runner, tmp_path):
     """1. kill -9 the server at tick 25: the robot never acts on a chunk afterwards, and the engine latches one
     fault within the action timeout (or the buffered chunk played out plus the starvation grace).
     2. The server restarted, SLOW_S slower per chunk (the injected delay): a new session whose first request carries
     only the new episode (all history padded, the new first frame); the robot keeps going and every chunk is the
     local one for the tick it was asked at (late chunks are merged aligned, never replayed from their start).
-    3. Then it stops answering (SIGSTOP with a chunk in flight): one fault within the same bound, no action after."""
+    With slack (FAULT_TIMEOUTS, a 10 s grace): this test pins the history and the chunks; the faults at LeRobot's
+    defaults are test_faults_at_lerobots_defaults_follow_the_turnaround_rule."""
     port = free_port()
     args = tls_server_args(checkpoint, lab, port, "--execution.idle_timeout_s=3")
     srv = Launched([str(BIN / "lerobot-temporalflow-serve"), *args], tmp_path / "server1.log",
@@ -543,23 +544,162 @@ def test_server_killed_restarted_slow_then_silent(checkpoint, lab, reference_run
         for rho in OFFSETS:  # the new episode's first frame, never a frame of the killed one
             np.testing.assert_array_equal(sent0[f"{HEAD}.history.{rho}"], episode2[0][HEAD])
         assert_chunks_are_the_local_ones(records, episode2, reference_runner)
+    finally:
+        srv.stop()
 
-        engine = engine_for(srv.endpoint, robot_tls(lab), **FAULT_TIMEOUTS)
-        stopped = {}
 
-        def freeze_once_in_flight(t):
-            if not stopped and t >= 20 and engine.runtime.pending is not None:
-                os.kill(srv.proc.pid, signal.SIGSTOP)
-                stopped["at"], stopped["time"] = t, time.monotonic()
+# Faults at LeRobot's defaults -------------------------------------------------------------------------------------
+# One server whose every chunk is slowed by the seconds written in a file (read at each call), so one start serves
+# every case. The robot side runs LeRobot's RemoteInferenceConfig defaults for everything that decides a fault
+# (refill_seconds 0.5, action_starvation_grace_s 1.0, action_timeout_s 5.0, max_observation_age_s 5.0); only the
+# connection start-up (startup/handshake timeouts) keeps slack for a loaded box.
+DELAYED_SERVER = """
+import sys, time
+from pathlib import Path
+from lerobot.inference.policy_runner import PolicyRunner
+delay_file, _predict = Path(sys.argv[1]), PolicyRunner.predict
+def delayed_predict(self, *args, **kwargs):  # the injected delay, as the file says at this call
+    time.sleep(float(delay_file.read_text() or 0))
+    return _predict(self, *args, **kwargs)
+PolicyRunner.predict = delayed_predict
+sys.argv = ["lerobot-temporalflow-serve", *sys.argv[2:]]
+from lerobot_temporalflow.inference.remote_server import main
+main()
+"""
+SLOW_FAULTS = ("Active motion buffer exhausted: action starvation grace expired",
+               "Dispatched action source observation is too old")
+HORIZON_S, TICK_S = 16 / FPS, 1 / FPS  # n_action_steps=16 at 5 Hz: 3.2 s; one control tick 0.2 s
 
+
+def lerobot_defaults() -> dict:
+    from dataclasses import fields
+
+    from lerobot.inference import RemoteInferenceConfig
+
+    names = ("refill_seconds", "action_starvation_grace_s", "action_timeout_s", "max_observation_age_s")
+    return {f.name: f.default for f in fields(RemoteInferenceConfig) if f.name in names}
+
+
+def record_accepts(engine) -> list[tuple[float, dict]]:
+    """(turnaround, LeRobot's last_accept: trimmed_actions / usable_actions) of every chunk the runtime merges."""
+    seen, accept = [], engine.runtime.accept
+
+    def recording(request, chunk, **kwargs):
+        accepted = accept(request, chunk, **kwargs)
+        seen.append((engine.runtime.clock() - request.submitted_at, dict(engine.runtime.last_accept)))
+        return accepted
+
+    engine.runtime.accept = recording
+    return seen
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_faults_at_lerobots_defaults_follow_the_turnaround_rule(checkpoint, lab, tmp_path):
+    """The rule docs/deploy.md states: a chunk asked at tick t arrives a turnaround T later with its first T/tick
+    actions already past (trimmed), so it leaves horizon - T usable; the next request leaves only when it arrives, so
+    the robot keeps going while horizon - T >= T (about T <= 1.5 s of a 3.2 s horizon), and otherwise runs dry and
+    faults once the starvation grace (1 s) passes without a chunk.
+    1. +0.6 s per chunk: keeps going; every merged chunk has usable = 16 - trimmed, trimmed = the ticks of its T.
+    2. +2.0 s per chunk: T > horizon / 2: one fault (ran dry: 'action starvation grace expired', or an action older
+       than max_observation_age_s), no action after it.
+    3. A reply that never comes (SIGSTOP with a chunk in flight): the fault comes when the buffered actions are
+       played plus the starvation grace, long before action_timeout_s.
+    4. lerobot-rollout, server killed: ends with one of the three messages docs/deploy.md lists."""
+    defaults = lerobot_defaults()
+    assert defaults == {"refill_seconds": 0.5, "max_observation_age_s": 5.0, "action_timeout_s": 5.0,
+                        "action_starvation_grace_s": 1.0}, defaults  # the figures the docs quote
+    grace, timeout = defaults["action_starvation_grace_s"], defaults["action_timeout_s"]
+    delay = tmp_path / "delay_s"
+    delay.write_text("0.6")
+    port = free_port()
+    srv = Launched([sys.executable, "-c", DELAYED_SERVER, str(delay),
+                    *tls_server_args(checkpoint, lab, port, "--execution.idle_timeout_s=3")],
+                   tmp_path / "server.log", f"tls/127.0.0.1:{port}").wait_ready()
+    frames = [scene_frame(s) for s in scene_steps(60)]
+    try:
+        engine = engine_for(srv.endpoint, robot_tls(lab), **defaults)
+        accepts = record_accepts(engine)
         try:
-            records, _ = run_episode(engine, frames, on_tick=freeze_once_in_flight, until_failed=True, max_s=90)
-            assert engine.failed and stopped, (stopped, engine.failure_traceback)
-            assert time.monotonic() - stopped["time"] < FAULT_BOUND_S, engine.failure_traceback
+            run_episode(engine, frames, until_failed=True, max_s=12)
+        finally:
+            engine.stop()
+        assert not engine.failed, engine.failure_traceback
+        warm = accepts[1:]  # the first is the cold start (nothing to trim)
+        assert len(warm) >= 2, accepts
+        print("+0.6 s per chunk: (turnaround s, trimmed, usable)",
+              [(round(t, 2), m["trimmed_actions"], m["usable_actions"]) for t, m in warm])
+        for turnaround, merged in warm:
+            assert merged["usable_actions"] == 16 - merged["trimmed_actions"], merged
+            assert merged["trimmed_actions"] <= turnaround / TICK_S + 1, (turnaround, merged)
+            assert turnaround <= (HORIZON_S - TICK_S) / 2, (turnaround, merged)  # inside the rule
+
+        delay.write_text("2.0")
+        time.sleep(3.5)  # the server's presence grace (idle_timeout_s=3) releases the closed session
+        engine = engine_for(srv.endpoint, robot_tls(lab), **defaults)
+        accepts = record_accepts(engine)
+        try:
+            _, dispatched = run_episode(engine, frames, until_failed=True, max_s=40)
+            assert engine.failed, "a 2 s turnaround of a 3.2 s horizon kept going"
+            # ran dry, or an action played past max_observation_age_s after its capture (T + playback > 5 s)
+            assert engine.failure_traceback in SLOW_FAULTS, engine.failure_traceback
+            print(f"+2.0 s per chunk: {engine.failure_traceback}")
             assert_motion_revoked(engine)
         finally:
             engine.stop()
-        assert [t for t, _, _ in records if t >= stopped["at"]] == []  # the frozen request never answered
+        assert dispatched and all(t > (HORIZON_S - TICK_S) / 2 for t, _ in accepts), accepts
+
+        delay.write_text("0")
+        time.sleep(3.5)
+        engine = engine_for(srv.endpoint, robot_tls(lab), **defaults)
+        frozen = {}
+
+        def freeze_once_in_flight(t):
+            if not frozen and t >= 20 and engine.runtime.pending is not None:
+                os.kill(srv.proc.pid, signal.SIGSTOP)
+                frozen.update(at=t, time=time.monotonic(), playback=engine.runtime.queue.qsize() * TICK_S)
+
+        try:
+            records, _ = run_episode(engine, frames, on_tick=freeze_once_in_flight, until_failed=True, max_s=60)
+            fault_after = time.monotonic() - frozen["time"]
+            print(f"frozen with {frozen['playback']:.1f} s buffered: fault {fault_after:.2f} s later")
+            assert engine.failed and "action starvation grace expired" in engine.failure_traceback, \
+                engine.failure_traceback
+            # played out + grace (+ 1 s for ticks on a loaded box), well before the 5 s request deadline
+            assert fault_after <= frozen["playback"] + grace + 1.0 < timeout, (fault_after, frozen)
+            assert_motion_revoked(engine)
+        finally:
+            os.kill(srv.proc.pid, signal.SIGCONT)
+            engine.stop()
+        assert [t for t, _, _ in records if t >= frozen["at"]] == []  # the frozen request never answered
+
+        time.sleep(3.5)
+        log = tmp_path / "rollout.log"
+        args = [a for a in remote_rollout_args(srv.endpoint, "temporalflow_remote")
+                if not a.startswith(("--inference.refill_seconds", "--inference.action_starvation_grace_s",
+                                     "--inference.action_timeout_s", "--inference.max_observation_age_s"))]
+        with open(log, "w") as out:
+            robot = subprocess.Popen([str(BIN / "lerobot-rollout"), "--strategy.type=base", "--robot.type=sim",
+                                      "--robot.env.type=temporalflow_toy", f"--robot.env.fps={FPS}",
+                                      "--task=push the square", f"--fps={FPS}", *args, "--duration=60",
+                                      f"--inference.tls.ca={lab / 'ca.pem'}",
+                                      f"--inference.tls.certificate={lab / 'robot.pem'}",
+                                      f"--inference.tls.private_key={lab / 'robot.key'}"],
+                                     stdout=out, stderr=subprocess.STDOUT, env=ENV, cwd=tmp_path)
+            deadline = time.monotonic() + 240
+            while "tick 15 is the first with full history" not in log.read_text(errors="replace"):
+                assert robot.poll() is None and time.monotonic() < deadline, log.read_text()[-4000:]
+                time.sleep(0.2)
+            os.kill(srv.proc.pid, signal.SIGKILL)
+            killed = time.monotonic()
+            robot.wait(120)
+        ended_after, text = time.monotonic() - killed, log.read_text(errors="replace")
+        messages = ("Remote inference stopped: Action request deadline exceeded",
+                    "Remote inference stopped: Active motion buffer exhausted: action starvation grace expired",
+                    "Server presence was lost during control acknowledgement")
+        assert any(m in text for m in messages), text[-4000:]
+        assert ended_after < HORIZON_S + timeout + 30, ended_after  # + the rollout's own shutdown
+        print(f"rollout after kill: rc={robot.returncode}, ended {ended_after:.1f} s later, "
+              f"{[m for m in messages if m in text]}")
     finally:
-        os.kill(srv.proc.pid, signal.SIGCONT)
         srv.stop()
