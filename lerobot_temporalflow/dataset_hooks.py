@@ -11,7 +11,9 @@ Two hooks on ``lerobot.datasets.factory`` (both called through that module's glo
 - ``make_dataset``: geometric image augmentation moves pixels but not the flow labels computed on the un-augmented
   policy plane, so it is refused before any data is read (photometric jitter is fine). Once the dataset is open,
   every one of its tasks, with pi0.5's longest state string, must fit ``tokenizer_max_length``
-  (``tokenization.check_prompt_budget``): LeRobot's tokenizer would cut the state out of the prompt silently.
+  (``tokenization.check_prompt_budget``): LeRobot's tokenizer would cut the state out of the prompt silently; and
+  every task's characters must be in the tokenizer's vocabulary (``tokenization.check_task_vocabulary``), or they
+  become <unk>.
 
 Other configs pass through untouched. Installed once, when the plugin is imported.
 """
@@ -97,14 +99,17 @@ def check_image_transforms(cfg) -> None:
 
 
 def check_dataset_prompts(policy_cfg, ds_meta, rename_map: dict[str, str] | None = None) -> None:
-    """Every task of the dataset, with its longest discretised state, fits the policy's prompt budget."""
+    """Every task of the dataset is in the tokenizer's vocabulary and, with its longest discretised state, fits the
+    policy's prompt budget."""
     from lerobot.utils.constants import OBS_STATE
 
-    from .tokenization import check_prompt_budget
+    from .tokenization import check_prompt_budget, check_task_vocabulary
 
     rename_map = rename_map or {}
     state_keys = [k for k in ds_meta.features if rename_map.get(k, k) == OBS_STATE]
     tasks = list(ds_meta.tasks.index) if ds_meta.tasks is not None else []
+    if tasks:
+        check_task_vocabulary(policy_cfg, tasks, f"dataset {ds_meta.repo_id} ({ds_meta.root})")
     if not state_keys or not tasks:
         return  # pi0.5's state step refuses a dataset without state at the first batch
     state_dim = int(ds_meta.features[state_keys[0]]["shape"][0])

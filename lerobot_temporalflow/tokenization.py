@@ -14,11 +14,16 @@ sees its proprioception. Two checks keep that from happening silently:
   string pi0.5 can write (every dimension in a 3-digit bin) must fit;
 - ``TemporalFlowTokenizerStep``: any prompt that the tokenizer actually cut is an error, in training and inference
   (an env's task is only known at its first step). A prompt that fits costs one sum over the attention mask.
+
+A character the vocabulary lacks (the char tokenizer's is printable ASCII) becomes ``<unk>``: two Chinese task texts,
+or an en dash and an em dash, give the same tokens. ``check_task_vocabulary`` runs at start-up over the dataset's
+tasks: tasks that become identical are an error, other unknown characters one warning naming them.
 """
 
 from __future__ import annotations
 
 import functools
+import logging
 import math
 import string
 from dataclasses import dataclass
@@ -80,6 +85,48 @@ class TemporalFlowTokenizerStep(TokenizerProcessorStep):
         if self.tokenizer is None and self.tokenizer_name is not None:
             config["tokenizer_name"] = self.tokenizer_name
         return config
+
+
+class TaskVocabularyError(ValueError):
+    """Distinct tasks that the tokenizer turns into the same tokens (their differing characters are all <unk>)."""
+
+
+def unknown_characters(tokenizer, text: str) -> list[str]:
+    """The characters of ``text`` that ``tokenizer`` maps to its unknown token (none for byte-fallback tokenizers)."""
+    unk = tokenizer.unk_token_id
+    if unk is None or unk not in tokenizer(text, add_special_tokens=False)["input_ids"]:
+        return []
+    return sorted(c for c in set(text) if unk in tokenizer(c, add_special_tokens=False)["input_ids"])
+
+
+def _describe(chars) -> str:
+    return ", ".join(f"{c!r} (U+{ord(c):04X})" for c in chars)
+
+
+def check_task_vocabulary(config, tasks: list[str], source: str) -> None:
+    """Every task's characters are in the tokenizer's vocabulary; otherwise they become <unk>. Distinct tasks that
+    then tokenise the same are an error (the policy could not tell them apart), other unknown characters a warning."""
+    tokenizer = tokenizer_for(config.tokenizer_name)
+    unknown = {t: unknown_characters(tokenizer, t) for t in tasks}
+    unknown = {t: chars for t, chars in unknown.items() if chars}
+    if not unknown:
+        return
+    chars = sorted({c for cs in unknown.values() for c in cs})
+    by_ids = {}
+    for t in tasks:
+        by_ids.setdefault(tuple(tokenizer(t, add_special_tokens=False)["input_ids"]), []).append(t)
+    same = next((ts for ts in by_ids.values() if len(set(ts)) > 1), None)
+    fix = (f"Write the tasks with the characters of tokenizer {config.tokenizer_name!r}"
+           + (" (printable ASCII)" if config.tokenizer_name == CHAR_TOKENIZER else "")
+           + (", or use --policy.model_size=full (PaliGemma's tokenizer)" if config.model_size != "full" else ""))
+    if same is not None:
+        raise TaskVocabularyError(
+            f"{source}: tasks {sorted(set(same))!r} give the same tokens: their characters {_describe(chars)} are not "
+            f"in the vocabulary of tokenizer {config.tokenizer_name!r} and all become <unk>, so the policy could not "
+            f"tell these tasks apart. {fix}")
+    logging.warning("temporalflow: %s: characters %s of %d task(s) (e.g. %r) are not in the vocabulary of tokenizer "
+                    "%r and become <unk>. %s", source, _describe(chars), len(unknown), next(iter(unknown)),
+                    config.tokenizer_name, fix)
 
 
 class PromptTooLongError(ValueError):

@@ -76,3 +76,39 @@ def test_lerobot_train_refuses_a_budget_that_cuts_the_state_before_the_first_ste
     assert "tokenizer_max_length=40" in out and "step:" not in out, out[-3000:]
     assert not (out_dir / "checkpoints").exists()
     assert VENV_BIN.is_dir()
+
+
+def _meta(tasks):
+    """What check_dataset_prompts reads of a LeRobotDatasetMetadata."""
+    import pandas as pd
+    from types import SimpleNamespace
+
+    return SimpleNamespace(tasks=pd.DataFrame({"task_index": range(len(tasks))}, index=tasks), repo_id="local/d",
+                           root="/data/d", features={"observation.state": {"shape": (5,)}})
+
+
+def test_tasks_the_char_tokenizer_cannot_tell_apart_are_refused_at_start_up():
+    """An en dash and an em dash are both <unk>: the two tasks would train as one."""
+    from lerobot_temporalflow.dataset_hooks import check_dataset_prompts
+    from lerobot_temporalflow.tokenization import TaskVocabularyError
+
+    cfg = TemporalFlowConfig(model_size="tiny", tokenizer_max_length=96)
+    with pytest.raises(TaskVocabularyError) as err:
+        check_dataset_prompts(cfg, _meta(["pick \u2013 place", "pick \u2014 place", TASK]))
+    msg = str(err.value)
+    assert msg.startswith("dataset local/d (/data/d): tasks ['pick \u2013 place', 'pick \u2014 place'] give the same "
+                          "tokens: their characters '\u2013' (U+2013), '\u2014' (U+2014) are not in the vocabulary")
+    assert "printable ASCII" in msg and "--policy.model_size=full" in msg and "\n" not in msg
+
+
+def test_a_task_with_unknown_characters_is_one_warning_naming_them(caplog):
+    from lerobot_temporalflow.dataset_hooks import check_dataset_prompts
+
+    cfg = TemporalFlowConfig(model_size="tiny", tokenizer_max_length=96, device="cpu")
+    with caplog.at_level("WARNING"):
+        check_dataset_prompts(cfg, _meta([TASK]))
+        assert not caplog.records  # printable ASCII: nothing to say
+        check_dataset_prompts(cfg, _meta(["\u628a\u65b9\u5757\u63a8\u5230\u5de6\u8fb9", TASK]))
+    warned = [r.getMessage() for r in caplog.records if "become <unk>" in r.getMessage()]
+    assert len(warned) == 1, warned
+    assert "'\u5757' (U+5757)" in warned[0] and "1 task(s)" in warned[0]
