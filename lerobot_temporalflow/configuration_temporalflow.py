@@ -169,6 +169,21 @@ class TemporalFlowConfig(PI05Config):
                 f"training dataset's fps metadata was wrong, retrain with --policy.history_fps=<its real rate>"
             )
 
+    def check_history_fps_is_the_checkpoints(self, saved_history_fps: float | None, source: str) -> None:
+        """Evaluation: history_fps is what the checkpoint's history was trained at, not a setting. An override
+        (--policy.history_fps at lerobot-eval) would only make check_control_rate pass at another rate; the offsets
+        would still have been learned at the saved rate."""
+        if not self.counts_frames or saved_history_fps is None or self.history_fps is None:
+            return
+        if not math.isclose(self.history_fps, float(saved_history_fps)):
+            raise TemporalFlowConfigError(
+                f"history_fps={self.history_fps:g} overrides the rate this checkpoint's history was trained at "
+                f"({float(saved_history_fps):g} Hz, {source}): at evaluation that only switches the control-rate "
+                f"check off, t-{self.history_offsets[0]} still means {self.history_offsets[0]} ticks of "
+                f"{float(saved_history_fps):g} Hz. Drop --policy.history_fps and run the env at "
+                f"{float(saved_history_fps):g} Hz; --policy.history_fps is a training flag (the dataset's real rate)"
+            )
+
     def _check_memory_fields(self) -> None:
         """history_mode=mem and pi05's MEM fields go together; nothing combines MEM with our history silently."""
         if self.history_mode == "mem" and not self.use_visual_memory:

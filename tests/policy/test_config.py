@@ -194,3 +194,25 @@ def test_geometric_augmentation_is_refused(tiny_dataset):
     cfg.dataset.image_transforms.tfs["affine"].weight = 0.0  # photometric only: fine
     ds = make_dataset(cfg)
     assert ds[5][HEAD].shape == (3, 3, 60, 80)
+
+
+def test_lerobot_eval_refuses_a_history_fps_override_of_the_checkpoint(tmp_path):
+    """--policy.history_fps=20 at lerobot-eval on a 10 Hz checkpoint used to pass the 20 Hz env's rate check without a
+    word (the override is what the check compared against); training's meaning of the flag stays (test_training)."""
+    from types import SimpleNamespace
+
+    import lerobot.policies.factory as factory
+    from lerobot.configs.policies import PreTrainedConfig
+
+    from lerobot_temporalflow.configuration_temporalflow import TemporalFlowConfigError
+
+    ckpt = _checkpoint_config(tmp_path / "ckpt")  # history_fps 10
+    env = SimpleNamespace(type="temporalflow_toy", fps=20)
+    overridden = PreTrainedConfig.from_pretrained(ckpt, cli_overrides=["--history_fps=20"])  # as lerobot-eval passes it
+    assert overridden.history_fps == 20
+    with pytest.raises(TemporalFlowConfigError, match=(
+            rf"history_fps=20 overrides the rate this checkpoint's history was trained at \(10 Hz, {ckpt}/config.json\)"
+            r".*Drop --policy.history_fps and run the env at 10 Hz")):
+        factory.make_policy(overridden, env_cfg=env)
+    with pytest.raises(ValueError, match=r"runs at 20 Hz but this policy's history was trained at 10 Hz"):
+        factory.make_policy(PreTrainedConfig.from_pretrained(ckpt), env_cfg=env)
