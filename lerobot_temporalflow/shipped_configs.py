@@ -34,6 +34,16 @@ def shipped_configs_dir() -> Path:
                              f"{_PACKAGE.parent / 'configs'}): the install is missing its package data")
 
 
+def is_shipped(path) -> bool:
+    """Whether ``path`` (a file or folder) lies inside this install's configs/: what a user writes there would list
+    as a shipped file, and a wheel's copy is site-packages."""
+    try:
+        Path(path).resolve().relative_to(shipped_configs_dir().resolve())
+    except (ValueError, ShippedConfigError):
+        return False
+    return True
+
+
 def shipped_names(kind: str = "embodiments") -> list[str]:
     if kind not in KINDS:
         raise ShippedConfigError(f"config kind {kind!r}: expected one of {', '.join(KINDS)}")

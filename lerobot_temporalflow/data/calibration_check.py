@@ -17,8 +17,9 @@ score = mean over frames of (motion + edges) / 2, in [0, 1]. Below ALIGNMENT_WAR
 A simulated recording that carries the simulator's own robot masks (meta/sim_robot_masks, data/sim_masks.py) also
 gets the IoU of the rendered silhouette with them, and a warning below SIM_IOU_WARNING.
 --refine maximises the score over the camera extrinsics (6-DoF; with --fit-intrinsics also fx, fy) from the YAML's
-guess (Nelder-Mead, coarse-to-fine blur) and writes the corrected YAML next to the original (under --out when given:
-a shipped file's folder is left alone), never over it.
+guess (Nelder-Mead, coarse-to-fine blur) and writes the corrected YAML next to the original (under --out when given),
+never over it. A shipped embodiment's refinement goes to the working directory: the install's configs/ is never
+written (a wheel's is site-packages, and a file there would list as shipped).
 """
 
 from __future__ import annotations
@@ -274,12 +275,21 @@ def refine(scorer: Scorer, T0: np.ndarray, K0: np.ndarray, fit_intrinsics: bool 
 
 def write_refined_yaml(emb, T: np.ndarray, K: np.ndarray | None, score_before: float, score_after: float,
                        out_dir: Path | None = None) -> Path:
-    """<stem>_refined.yaml in `out_dir` (default: next to the embodiment file): the same content with the fitted
-    camera. Written elsewhere, its relative robot paths are made absolute (as Embodiment.resolve_path reads them)."""
+    """<stem>_refined.yaml in `out_dir` (default: next to the embodiment file, or the working directory for a shipped
+    one): the same content with the fitted camera. Written elsewhere, its relative robot paths are made absolute (as
+    Embodiment.resolve_path reads them)."""
     import yaml
 
+    from lerobot_temporalflow.shipped_configs import is_shipped, shipped_configs_dir
+
     raw = dict(emb.raw)
-    folder = emb.path.parent if out_dir is None else Path(out_dir)
+    if out_dir is None:
+        folder = Path.cwd() if is_shipped(emb.path) else emb.path.parent
+    elif is_shipped(out_dir):
+        raise ValueError(f"--out {out_dir} is inside the install's shipped configs ({shipped_configs_dir()}): a "
+                         "refined embodiment written there would list as shipped; give a folder of your own")
+    else:
+        folder = Path(out_dir)
     if folder.resolve() != emb.path.parent.resolve() and isinstance(raw.get("robot"), dict):
         robot = dict(raw["robot"])
         for k in ("urdf", "mjcf"):
@@ -475,8 +485,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="output folder (default: DATASET/temporal_flow_check)")
     p.add_argument("--video", action="store_true", help="also one MP4 per checked episode")
     p.add_argument("--refine", action="store_true",
-                   help="fit the camera extrinsics to the frames; writes <embodiment>_refined.yaml next to it, or "
-                        "under --out when given")
+                   help="fit the camera extrinsics to the frames; writes <embodiment>_refined.yaml next to it "
+                        "(a shipped embodiment: in the working directory), or under --out when given")
     p.add_argument("--fit-intrinsics", action="store_true", help="with --refine: also fit fx, fy")
     return p
 

@@ -131,6 +131,32 @@ def test_refine_raises_the_score_and_writes_the_yaml_under_out_not_beside_the_or
     assert fixed.robot.num_links == Embodiment.load(bad).robot.num_links  # its URDF still resolves from out/
 
 
+def test_refining_a_shipped_embodiment_never_writes_into_the_package(tmp_path, monkeypatch):
+    """Without --out, a shipped file's refinement used to land in the install's configs/embodiments/ (site-packages
+    for a wheel), where it then listed as a shipped embodiment: it goes to the working directory, and an --out
+    inside the shipped configs is refused."""
+    from lerobot_temporalflow.data.calibration_check import write_refined_yaml
+    from lerobot_temporalflow.data.embodiment import Embodiment
+    from lerobot_temporalflow.shipped_configs import is_shipped, shipped_config
+
+    emb = Embodiment.load(shipped_config("so101_front.yaml"))
+    assert is_shipped(emb.path)
+    shipped = sorted(p.name for p in emb.path.parent.iterdir())
+    monkeypatch.chdir(tmp_path)
+    T = emb.T_cam_from_base.copy()
+    T[0, 3] += 0.01
+    try:
+        written = write_refined_yaml(emb, T, None, 0.5, 0.6)
+    finally:  # before the fix the file landed in the package: leave the checkout as it was
+        (emb.path.parent / "so101_front_refined.yaml").unlink(missing_ok=True)
+    assert written == tmp_path / "so101_front_refined.yaml"
+    assert sorted(p.name for p in emb.path.parent.iterdir()) == shipped
+    refined = Embodiment.load(written)  # its robot still resolves from the working directory
+    assert refined.robot.num_links == emb.robot.num_links and np.allclose(refined.T_cam_from_base, T)
+    with pytest.raises(ValueError, match=r"--out .* is inside the install's shipped configs"):
+        write_refined_yaml(emb, T, None, 0.5, 0.6, out_dir=emb.path.parent)
+
+
 def test_check_refuses_zero_frames_in_one_line(rendered_dataset, tmp_path):
     """--frames 0 sampled no frame at all and was reported as 'no episode among [...] is longer than the gap'."""
     res = _cli(rendered_dataset, SO101_YAML, "--frames", "0", "--out", tmp_path / "out")
