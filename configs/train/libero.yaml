@@ -19,6 +19,13 @@ policy:
   history_mode: queries
   history_offsets: [15, 8]
   history_camera: observation.images.image   # LIBERO's agentview (head) camera in LeRobot's naming
+  # The frames' real rate, not the dataset card's 10 fps: every frame is one 20 Hz control step. openvla's
+  # regenerate_libero_dataset.py replays LIBERO's demos one env.step (robosuite control_freq 20) per frame, dropping
+  # no-op steps (1,693 successful episodes, this dataset's count); openpi's convert_libero_data_to_lerobot.py copies
+  # those frames one for one and declares fps=10. LeRobot's LiberoEnvConfig steps at fps=20 ("Must match robosuite's
+  # default control_freq", lerobot/envs/configs.py) and lerobot-eval sends one dataset-style action per step. So t-15
+  # is 0.75 s back, and lerobot-eval --env.type=libero (20 Hz) accepts the checkpoint.
+  history_fps: 20
   flow_loss_weight: 1.0
   chunk_size: 50
   n_action_steps: 16
