@@ -78,19 +78,29 @@ def test_the_module_prints_a_recipe_path_for_lerobot_train(capsys):
 
 
 def test_pyproject_ships_every_subpackage_and_every_config_file():
-    """The package list is explicit (pyproject.toml, for the configs/ mapping): a new subpackage or a config file
-    the package-data globs miss would be left out of the wheel without a word."""
+    """The package list is explicit (pyproject.toml): a new subpackage, or a config file setup.py's globs miss, would
+    be left out of the wheel without a word."""
     st = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
     from setuptools import find_packages
 
     found = find_packages(str(REPO), include=["lerobot_temporalflow*", "lerobot_policy_temporalflow*"])
     assert sorted(set(found) - set(st["packages"])) == []
-    assert st["package-dir"] == {"lerobot_temporalflow.configs": "configs"}
+    # no mapping (setup.py copies configs/ into the wheel): a mapped package-dir makes the editable install noisy
+    assert st["package-dir"] == {"": "."}
+    globs = _setup_py_config_globs()
     for f in sorted(p for p in (REPO / "configs").rglob("*") if p.is_file()):
-        rel = f.relative_to(REPO / "configs")
-        pkg = ".".join(("lerobot_temporalflow.configs", *rel.parent.parts))
-        assert pkg in st["packages"], rel
-        assert any(fnmatch.fnmatch(rel.name, g) for g in st["package-data"].get(pkg, [])), rel
+        rel = f.relative_to(REPO / "configs").as_posix()
+        assert any(fnmatch.fnmatch(rel, g) for g in globs), rel  # a file setup.py would leave out of the wheel
+    assert "graft configs" in (REPO / "MANIFEST.in").read_text().split("\n")  # and the sdist
+
+
+def _setup_py_config_globs() -> tuple[str, ...]:
+    import ast
+
+    tree = ast.parse((REPO / "setup.py").read_text())
+    (value,) = [n.value for n in ast.walk(tree) if isinstance(n, ast.Assign)
+                and any(getattr(t, "id", None) == "CONFIG_GLOBS" for t in n.targets)]
+    return ast.literal_eval(value)
 
 
 # ---------------------------------------------------------------------------------------------- installs
@@ -106,9 +116,11 @@ def _venv(where: Path) -> tuple[Path, Path]:
     return py, site
 
 
-def _run(cmd, cwd, env, timeout=240) -> str:
+def _run(cmd, cwd, env, timeout=240, quiet=False) -> str:
     res = subprocess.run([str(c) for c in cmd], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
     assert res.returncode == 0, f"{cmd}\n{res.stdout[-3000:]}\n{res.stderr[-3000:]}"
+    if quiet:  # what `make venv` shows (pip -q): nothing, in particular no setuptools editable-finder warning
+        assert "Warning" not in res.stderr and "Please be careful" not in res.stderr, res.stderr[-3000:]
     return res.stdout
 
 
@@ -137,7 +149,7 @@ def test_a_wheel_install_labels_with_a_shipped_embodiment_by_name(tmp_path):
     src = tmp_path / "src"  # a copy: the build writes build/ and *.egg-info into the tree it builds
     src.mkdir()
     skip = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info")
-    for name in ("pyproject.toml", "README.md"):
+    for name in ("pyproject.toml", "setup.py", "MANIFEST.in", "README.md"):
         shutil.copy(REPO / name, src / name)
     for name in ("configs", "lerobot_temporalflow", "lerobot_policy_temporalflow"):
         shutil.copytree(REPO / name, src / name, ignore=skip)
@@ -168,8 +180,8 @@ def test_a_wheel_install_labels_with_a_shipped_embodiment_by_name(tmp_path):
     assert manifest["embodiment"]["file"] == str(shipped / "embodiments" / "libero_panda_agentview.yaml")
 
     py, site = _venv(tmp_path / "editable_venv")
-    _run([py, *pip, "install", "--no-deps", "--no-index", "--ignore-installed", "--no-build-isolation", "-e", src],
-         elsewhere, env)
+    _run([py, *pip, "install", "-q", "--no-deps", "--no-index", "--ignore-installed", "--no-build-isolation", "-e",
+          src], elsewhere, env, quiet=True)
     seen = json.loads(_run([py, "-c", PROBE], elsewhere, env).strip().splitlines()[-1])
     assert seen["package"] == str(src / "lerobot_temporalflow" / "__init__.py")
     assert seen["recipe"] == str(src / "configs" / "train" / "libero.yaml")
