@@ -199,7 +199,7 @@ def load(checkpoint, dataset_root, device: str = "cpu"):
 
     import lerobot_policy_temporalflow  # noqa: F401  registers the policy type
 
-    from .data.label_store import find_label_store
+    from .data.label_store import find_label_store, read_info
     from .modeling_temporalflow import _open_label_lookup
     from .video_backend import choose_video_backend
 
@@ -208,22 +208,46 @@ def load(checkpoint, dataset_root, device: str = "cpu"):
         raise FileNotFoundError(f"--checkpoint {checkpoint}: no config.json (expected a pretrained_model directory)")
     if not (root / "meta" / "info.json").is_file():
         raise FileNotFoundError(f"--dataset-root {root}: no meta/info.json (expected a LeRobotDataset root)")
+    fps = read_info(root).get("fps")  # the history offsets become timestamps with it (resolve_delta_timestamps)
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not fps > 0:
+        raise ValueError(f"--dataset-root {root}: meta/info.json has fps={fps!r}, expected the dataset's frame rate "
+                         "in Hz (a positive number, as LeRobot writes it)")
     cfg = PreTrainedConfig.from_pretrained(str(checkpoint))
     if cfg.type != "temporalflow":
         raise ValueError(f"--checkpoint {checkpoint}: policy type {cfg.type!r}, expected 'temporalflow'")
     cfg.device = device
     meta = LeRobotDatasetMetadata(f"local/{root.name}", root=root)
+    check_dataset_features(cfg, meta, checkpoint)
     ds = LeRobotDataset(f"local/{root.name}", root=root, video_backend=choose_video_backend(),
                         delta_timestamps=resolve_delta_timestamps(cfg, meta))
     policy = get_policy_class(cfg.type).from_pretrained(str(checkpoint), config=cfg)
     policy.eval()
     pre, _ = make_pre_post_processors(cfg, pretrained_path=str(checkpoint))
     labels = None
-    if cfg.query_offsets and not all(flow_key(r) in meta.features for r in cfg.query_offsets):
-        labels = _open_label_lookup(cfg, meta) if find_label_store(root) is not None else None
-    has_labels = bool(cfg.query_offsets) and (labels is not None or
-                                              all(flow_key(r) in meta.features for r in cfg.query_offsets))
+    as_features = bool(cfg.query_offsets) and all(flow_key(r) in meta.features for r in cfg.query_offsets)
+    if as_features or (cfg.query_offsets and find_label_store(root) is not None):
+        # training's checks, freshness and the labels' camera for a sidecar, the recorded camera for copied labels
+        labels = _open_label_lookup(cfg, meta)  # None for copied labels: they arrive in the batch
+    has_labels = labels is not None or as_features
     return policy, pre, ds, labels, has_labels
+
+
+def check_dataset_features(cfg, meta, checkpoint) -> None:
+    """The dataset gives the state and action the checkpoint was trained on (same keys, same sizes): another robot's
+    dataset would otherwise fail inside the model with a tensor-size error."""
+    from lerobot.configs.types import FeatureType
+
+    expected = {k: ft for k, ft in {**cfg.input_features, **cfg.output_features}.items()
+                if ft.type in (FeatureType.STATE, FeatureType.ACTION)}
+    for key, ft in expected.items():
+        got = meta.features.get(key)
+        if got is None:
+            raise ValueError(f"--dataset-root {meta.root}: no feature {key!r} (meta/info.json), but checkpoint "
+                             f"{checkpoint} reads it with shape {tuple(ft.shape)} (config.json)")
+        if tuple(got["shape"]) != tuple(ft.shape):
+            raise ValueError(f"--dataset-root {meta.root}: {key!r} has shape {tuple(got['shape'])} (meta/info.json) "
+                             f"but checkpoint {checkpoint} was trained with {tuple(ft.shape)} (config.json): diagnose "
+                             "needs a dataset of the checkpoint's robot")
 
 
 def diagnose(checkpoint, dataset_root, *, out_dir=None, max_frames: int = 128, batch_size: int = 8, seed: int = 0,

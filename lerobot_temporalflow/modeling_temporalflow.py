@@ -500,8 +500,11 @@ def _open_label_lookup(config: TemporalFlowConfig, dataset_meta):
             f"{flow_key(config.query_offsets[0])!r} features nor a label sidecar. Run `lerobot-temporalflow-label` "
             "on it, or set --policy.flow_loss_weight=0 (the '2Q w/o flow' ablation)."
         )
+    # Freshness first: a sidecar copied from another dataset names that dataset's camera, and a camera hint would
+    # send the user after a camera this dataset may not have
+    labels = SidecarLabels(store, dataset_meta, config.query_offsets)
     _check_label_camera(store.camera_key, store.embodiment_name, f"{store.dir}/manifest.json", config, dataset_meta)
-    return SidecarLabels(store, dataset_meta, config.query_offsets)
+    return labels
 
 
 def _check_label_camera(labelled: str | None, embodiment: str | None, record: str, config: TemporalFlowConfig,
@@ -527,6 +530,12 @@ def _check_label_camera(labelled: str | None, embodiment: str | None, record: st
     if labelled_as == camera:
         return
     camera_in_dataset = next((d for d, p in to_policy.items() if p == camera), camera)
+    if dataset_keys and labelled not in dataset_keys:
+        raise ValueError(
+            f"{record}: the flow labels were made for camera {labelled!r} (embodiment {embodiment or '?'!r}), which "
+            f"is not a key of dataset {getattr(dataset_meta, 'repo_id', '?')}: they belong to another dataset. Label "
+            f"this one's {camera_in_dataset!r} (`lerobot-temporalflow-label`)"
+        )
 
     def was(key, ds_key):
         return f"dataset key {ds_key!r}, renamed by --rename_map; " if ds_key != key else ""

@@ -372,11 +372,18 @@ class LabelStore:
     def check_fresh(self, dataset_root, embodiment_hash: str | None = None):
         """Refuse labels computed for another dataset state or another embodiment."""
         keys = self.manifest["source_keys"]
-        fp = dataset_fingerprint(Path(dataset_root), keys)
+        try:
+            fp = dataset_fingerprint(Path(dataset_root), keys)
+        except KeyError as e:  # the labelled columns are not even there: labels of another dataset
+            fp = f"none: {e.args[0]}"
         if fp != self.manifest["dataset_fingerprint"]:
+            # The fingerprint cannot tell a copied sidecar from an edited dataset; either way the labels describe
+            # frames this dataset does not have, which is what the user must hear (not a camera hint)
             raise StaleLabelsError(
-                f"{self.dir}: stale flow labels: the dataset at {dataset_root} changed since labelling (fingerprint of "
-                f"frame layout + columns {keys} differs); relabel with --overwrite"
+                f"{self.dir}: stale flow labels: they belong to another dataset, or to the dataset at {dataset_root} "
+                f"before it changed (the manifest's dataset_fingerprint {self.manifest['dataset_fingerprint'][:12]} "
+                f"is not this dataset's {fp[:12]}: frame layout, fps and columns {keys}); label this dataset with "
+                f"`lerobot-temporalflow-label {dataset_root} <embodiment.yaml> --overwrite`"
             )
         if embodiment_hash is not None and embodiment_hash != self.manifest["embodiment"]["hash"]:
             raise StaleLabelsError(

@@ -77,7 +77,7 @@ def test_stale_labels_are_refused(dataset_copy, tmp_path):
         return c
 
     rewrite_column(dataset_copy, "observation.joint_pos", nudge)
-    with pytest.raises(StaleLabelsError, match=r"the dataset at .* changed since labelling"):
+    with pytest.raises(StaleLabelsError, match=r"belong to another dataset, or to the dataset at .* before it changed"):
         attach_flow_labels(load_dataset(dataset_copy))
 
 

@@ -238,7 +238,8 @@ def test_console_script_stale_sidecar_is_one_line_and_status_2(sidecar_checkpoin
     res = _diagnose_cli("--checkpoint", ckpt, "--dataset-root", root, "--max-frames", "2", "--pictures", "0")
     assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr[-3000:]
     line = [ln for ln in res.stderr.splitlines() if ln.startswith("lerobot-temporalflow-diagnose: ")]
-    assert len(line) == 1 and "stale flow labels: the dataset at " in line[0] and str(root) in line[0], res.stderr
+    assert len(line) == 1 and "stale flow labels: they belong to another dataset, or to the dataset at " in line[0]
+    assert str(root) in line[0], res.stderr
 
 
 def test_console_script_refuses_zero_max_frames_up_front(sidecar_checkpoint, tmp_path):
@@ -264,3 +265,67 @@ def test_console_script_says_the_flow_section_was_skipped_without_labels(sidecar
     report = json.loads((tmp_path / "o" / "diagnostics.json").read_text())
     assert report["flow"] == {"skipped": why} and list(report["loss"]) == ["correct", "removed", "swapped",
                                                                            "other_episode"]
+
+
+# One line and status 2 where diagnose used to print a table of the wrong thing or a traceback (issue 30 §3-4) ------
+def _diagnose_lines(capsys, ckpt, root):
+    from lerobot_temporalflow.diagnostics import main
+
+    code = main(["--checkpoint", str(ckpt), "--dataset-root", str(root), "--max-frames", "2", "--pictures", "0"])
+    err = capsys.readouterr().err.strip().splitlines()
+    return code, [ln for ln in err if ln.startswith("lerobot-temporalflow-diagnose: ")]
+
+
+def test_copied_labels_of_another_camera_are_refused_as_in_training(checkpoints, tiny_dataset, tmp_path, capsys):
+    """The tiny dataset carries its labels as features; its provenance file now names the wrist camera. Training
+    refused this dataset; diagnose printed a full end-point-error table."""
+    from lerobot_temporalflow.data.attach import LABEL_PROVENANCE
+    from tests.policy.tiny import WRIST
+
+    root = _copy(tiny_dataset.root, tmp_path / "tiny")
+    record = root / LABEL_PROVENANCE
+    record.write_text(json.dumps({**json.loads(record.read_text()), "camera_key": WRIST}))
+    code, lines = _diagnose_lines(capsys, checkpoints["queries"], root)
+    assert code == 2 and len(lines) == 1, lines
+    assert f"the flow labels were made for camera {WRIST!r}" in lines[0] and f"history camera is {HEAD!r}" in lines[0]
+
+
+def test_a_dataset_of_another_state_size_names_both(checkpoints, tmp_path, capsys, monkeypatch):
+    import tests.policy.tiny as tiny
+
+    monkeypatch.setattr(tiny, "STATE_DIM", tiny.STATE_DIM + 2)
+    root = tmp_path / "wider"
+    tiny.make_dataset(root, episodes=2, length=18)
+    code, lines = _diagnose_lines(capsys, checkpoints["queries"], root)
+    assert code == 2 and len(lines) == 1, lines
+    assert lines[0] == (f"lerobot-temporalflow-diagnose: --dataset-root {root}: 'observation.state' has shape "
+                        f"({tiny.STATE_DIM},) (meta/info.json) but checkpoint {checkpoints['queries']} was trained with "
+                        f"({tiny.STATE_DIM - 2},) (config.json): diagnose needs a dataset of the checkpoint's robot")
+
+
+def test_a_dataset_without_fps_is_one_line(checkpoints, tiny_dataset, tmp_path, capsys):
+    root = _copy(tiny_dataset.root, tmp_path / "tiny")
+    info = json.loads((root / "meta" / "info.json").read_text())
+    del info["fps"]
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    code, lines = _diagnose_lines(capsys, checkpoints["queries"], root)
+    assert code == 2 and lines == [f"lerobot-temporalflow-diagnose: --dataset-root {root}: meta/info.json has "
+                                   "fps=None, expected the dataset's frame rate in Hz (a positive number, as LeRobot "
+                                   "writes it)"], lines
+
+
+def test_a_sidecar_copied_from_another_dataset_says_so(sidecar_checkpoint, checkpoints, tmp_path, capsys):
+    """The LIBERO-like dataset's sidecar (camera observation.images.image) copied into an unlabelled tiny dataset
+    (cameras head and wrist): the hint used to be --policy.history_camera=observation.images.image."""
+    import shutil
+
+    from tests.policy.tiny import make_dataset
+
+    libero_root, _ = sidecar_checkpoint
+    root = tmp_path / "unlabelled"
+    make_dataset(root, episodes=2, length=18, with_labels=False)
+    shutil.copytree(libero_root / "temporal_flow", root / "temporal_flow")
+    code, lines = _diagnose_lines(capsys, checkpoints["queries"], root)
+    assert code == 2 and len(lines) == 1, lines
+    assert "stale flow labels: they belong to another dataset" in lines[0] and "dataset_fingerprint" in lines[0]
+    assert "history_camera" not in lines[0] and f"lerobot-temporalflow-label {root} " in lines[0]
