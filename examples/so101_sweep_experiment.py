@@ -154,6 +154,29 @@ def replan_summary(rollout_log: Path, ckpt: Path) -> dict:
     return {"replans": {k: v for k, v in summary.items() if k != "records"}}
 
 
+def oracle_stage(root: Path, a) -> dict:
+    """The closed-loop ceiling of a single-frame policy (so101_sweep.single_frame_oracle_success: LeRobot's eval loop
+    on the same env, episode length and seeds as the rows), once per experiment; kept next to the results."""
+    from lerobot_temporalflow.sim.so101_sweep import single_frame_oracle_success
+
+    out = root / "data" / "single_frame_oracle.json"
+    kept = Path(a.results) / ORACLE_RESULT if a.results else None
+    for path in (kept, out):
+        if path is not None and path.is_file():
+            found = json.loads(path.read_text())
+            if found["n"] == a.oracle_episodes:
+                return found
+    res = single_frame_oracle_success(a.oracle_episodes, seed=a.eval_seed, episode_length=a.eval_length)
+    out.write_text(json.dumps(res, indent=1))
+    if kept is not None:
+        kept.parent.mkdir(parents=True, exist_ok=True)
+        kept.write_text(json.dumps(res, indent=1))
+    return res
+
+
+ORACLE_RESULT = "single_frame_oracle.json"
+
+
 def kept_result(a, row: str, seed: int) -> Path | None:
     """Where a finished row-seed's result is kept across machines and sessions (--results), or None."""
     return Path(a.results) / f"{row}_seed{seed}.json" if a.results else None
@@ -379,8 +402,10 @@ def primary_split(heldout: dict) -> dict:
 
 def table(root: Path, results: Path | None = None) -> str:
     paths = sorted((root / "runs").glob("*/seed*/done.json"))
+    oracle = [p for p in (root / "data" / ORACLE_RESULT,) if p.is_file()]
     if results is not None and Path(results).is_dir():  # kept results of other machines / sessions
         paths += sorted(Path(results).glob("*_seed*.json"))  # after the local ones: the kept record wins
+        oracle += [p for p in (Path(results) / ORACLE_RESULT,) if p.is_file()]
     found = {}  # (row, seed) -> (result, the file it came from)
     for p in paths:
         d = json.loads(p.read_text())
@@ -408,7 +433,14 @@ def table(root: Path, results: Path | None = None) -> str:
         f"Bayes-optimal single-frame velocity at the same draws), squared chunk error {prim['mse_bound']:.4f} for "
         "the best point prediction"
         + (f", {sampler:.4f} for the perfect single-frame sampler (its Euler run from the same noise)"
-           if sampler is not None else "") + "; on the other frames all are 0.", "",
+           if sampler is not None else "") + "; on the other frames all are 0."]
+    if oracle:
+        o = json.loads(oracle[-1].read_text())
+        lo, hi = wilson_interval(o["successes"], o["n"])
+        lines[-1] += (f" Closed-loop ceiling of a single-frame policy (the Bayes single-frame sampler acting through "
+                      f"LeRobot's eval loop): {o['successes']}/{o['n']} [{lo:.2f}, {hi:.2f}], "
+                      f"{o['replans']['right_way']}/{o['replans']['replans']} replans the right way.")
+    lines += ["",
         "| row | seeds | FM loss, primary | per seed (below the bound) | minus the bound, per seed (95 % across "
         "episodes) | minus the bound, across seeds (95 %) | FM loss, other | FM loss, pre-roll | sampled chunk "
         "error, primary | removed | swapped | other episode | EPE t-8 / zero px | replans the right way | "
@@ -461,6 +493,7 @@ def picture(root: Path, out_png: Path, rows=("pi05", "queries_l1"), seed: int = 
 
     from lerobot_temporalflow.diagnostics import evaluate_batch, load, matched_noise_time
     from lerobot_temporalflow.flow.policy_plane import ImageTransform, transform_image
+    from lerobot_temporalflow.sim import so101_sweep
     from lerobot_temporalflow.viz.flow_field import draw_flow_field
 
     heldout = root / "data" / "heldout"
@@ -475,7 +508,7 @@ def picture(root: Path, out_png: Path, rows=("pi05", "queries_l1"), seed: int = 
     frame = np.asarray(hf["frame_index"]).reshape(-1)
     k = np.asarray(hf["labels.pose_index"]).reshape(-1)
     direction = np.asarray(hf["labels.direction"]).reshape(-1)
-    ok = (episode == episode[0]) & (k == pose) & (frame >= 15)
+    ok = (episode == episode[0]) & (k == pose) & (frame >= so101_sweep.PRE_ROLL_FRAMES)  # scored: full history
     twins = [int(np.flatnonzero(ok & (direction == d))[0]) for d in (1, -1)]
 
     def plane(img):  # (C, H, W) in [0, 1] -> (224, 224, 3) uint8 on the policy plane
@@ -565,6 +598,8 @@ def main(argv=None):
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--eval-length", type=int, default=120)
     p.add_argument("--eval-seed", type=int, default=100_000)
+    p.add_argument("--oracle-episodes", type=int, default=50,
+                   help="episodes of the single-frame oracle's closed-loop ceiling (0: skip it)")
     p.add_argument("--results", default=str(REPO / "docs" / "history_task_runs"),
                    help="finished row-seeds are kept here (and skipped from here); '' to keep nothing")
     p.add_argument("--jobs", type=int, default=1)
@@ -593,6 +628,8 @@ def main(argv=None):
         results = list(pool.map(lambda rs: row_seed(root, rs[0], rs[1], a), order))
     if a.train_only:
         return results
+    if a.oracle_episodes > 0:
+        oracle_stage(root, a)
     text = table(root, a.results or None)
     (root / "table.md").write_text(text + "\n")
     print(text)

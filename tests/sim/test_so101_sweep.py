@@ -176,11 +176,13 @@ def test_experiment_runs_every_stage_and_resumes_a_killed_training(tmp_path):
     out = tmp_path / "exp"
     cmd = [sys.executable, str(REPO / "examples" / "so101_sweep_experiment.py"), f"--out={out}", "--rows", "pi05",
            "queries_l1", "--seeds=1", "--episodes=2", "--heldout-episodes=2", "--steps=4", "--save-every=2",
-           "--diagnose-frames=8", "--eval-episodes=1", "--eval-length=100", "--quiet", "--nice=0",
-           f"--results={tmp_path / 'kept'}"]
+           "--diagnose-frames=8", "--eval-episodes=1", "--eval-length=100", "--oracle-episodes=1", "--quiet",
+           "--nice=0", f"--results={tmp_path / 'kept'}"]
     res = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=1500, cwd=tmp_path)
     assert res.returncode == 0, (res.stdout + res.stderr)[-4000:]
     assert "| pi05 | 1 |" in res.stdout and "| queries_l1 | 1 |" in res.stdout
+    assert "Closed-loop ceiling of a single-frame policy" in res.stdout  # the oracle ran and is kept
+    assert json.loads((tmp_path / "kept" / "single_frame_oracle.json").read_text())["n"] == 1
     run = out / "runs" / "queries_l1" / "seed0"
     done = json.loads((run / "done.json").read_text())
     assert set(done["diagnose"]) == {"removed", "swapped", "other_episode"} and done["eval"]["n"] == 1
