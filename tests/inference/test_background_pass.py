@@ -9,6 +9,7 @@ import torch
 
 from lerobot_temporalflow.temporal_model import History
 from tests.inference.test_policy_history import configured, raw_obs, seeded_noise
+from tests.numerics import assert_equal_up_to_summation_order
 from tests.policy.tiny import make_policy_and_processors
 
 MODES = ("queries", "q8_only", "q15_only", "multi_frame")
@@ -224,4 +225,4 @@ def test_denoising_over_the_action_readable_columns_equals_the_whole_cache(bundl
         pruned = model.sample_actions(images, img_masks, tokens, masks, noise=noise.clone(), history=history)
         monkeypatch.setattr(type(model), "action_readable_cache", lambda self, kv, pads, groups: (kv, pads, groups))
         whole = model.sample_actions(images, img_masks, tokens, masks, noise=noise.clone(), history=history)
-    assert (pruned - whole).abs().max() <= 1e-6
+    assert_equal_up_to_summation_order(pruned, whole, what="pruned vs whole cache")
