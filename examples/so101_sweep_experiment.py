@@ -10,13 +10,15 @@ is the tiny preset trained from scratch with `lerobot-train` on the same demonst
 
     pi05 (history_mode=none), multi_frame, mem (pi0.5 + MEM, t-16/t-8/t), queries lambda=0, 1 and 10
 
-and measured on held-out episodes (same noise per frame for every model):
-- the action error: squared error of the sampled chunk against the recorded one, in the policy's normalized action
-  units, on the ambiguous frames and on the others, next to the single-frame bound computed from the held-out
-  demonstrations (so101_sweep.single_frame_bound: no single-frame policy can go below it);
-- the flow-matching action loss on the same split;
+and measured on 24 held-out episodes (the same noise/time draws per frame for every model):
+- the flow-matching action loss (4 draws per frame) on the primary frames (ambiguous, after the pre-roll: every
+  twin has its full history), next to the exact single-frame bound at the same draws (so101_sweep.flow_matching_bound),
+  paired frame by frame; the other scored frames and the pre-roll apart;
+- the squared error of one sampled chunk, next to the perfect single-frame sampler's, measured by running it;
 - `lerobot-temporalflow-diagnose`: removed / swapped / other-episode history;
-- `lerobot-eval --env.type=so101_sweep` success with its Wilson interval.
+- `lerobot-eval --env.type=so101_sweep` success with its Wilson interval, and at each replan whether the chunk went
+  the right way (so101_sweep.replan_directions); the single-frame ceiling by the Bayes single-frame sampler acting
+  through LeRobot's eval loop (so101_sweep.single_frame_oracle_success).
 
 Each row-seed writes its stages under OUT/runs/<row>/seed<k>/ and skips what exists; a killed training resumes from
 its last checkpoint (`lerobot-train --resume=true`, a checkpoint every --save-every steps), so the whole table
@@ -588,19 +590,19 @@ def main(argv=None):
     p.add_argument("--seeds", type=int, default=3, help="seeds 0 .. N-1 of every row")
     p.add_argument("--only-seeds", type=int, nargs="+", default=None, help="these seeds instead of --seeds")
     p.add_argument("--episodes", type=int, default=40)
-    p.add_argument("--heldout-episodes", type=int, default=5)
+    p.add_argument("--heldout-episodes", type=int, default=24)  # intervals across episodes that resolve a 40 % gain
     p.add_argument("--data-seed", type=int, default=0)
-    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--steps", type=int, default=4000)
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--lr", type=float, default=5e-4)
-    p.add_argument("--save-every", type=int, default=250)
+    p.add_argument("--save-every", type=int, default=500)
     p.add_argument("--diagnose-frames", type=int, default=96)
     p.add_argument("--eval-episodes", type=int, default=10)
-    p.add_argument("--eval-length", type=int, default=120)
+    p.add_argument("--eval-length", type=int, default=140)  # so101_sweep.EPISODE_LENGTH: the demos need 100
     p.add_argument("--eval-seed", type=int, default=100_000)
     p.add_argument("--oracle-episodes", type=int, default=50,
                    help="episodes of the single-frame oracle's closed-loop ceiling (0: skip it)")
-    p.add_argument("--results", default=str(REPO / "docs" / "history_task_runs"),
+    p.add_argument("--results", default=str(REPO / "docs" / "history_task_runs_v2"),
                    help="finished row-seeds are kept here (and skipped from here); '' to keep nothing")
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--nice", type=int, default=10)
