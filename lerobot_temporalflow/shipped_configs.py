@@ -1,8 +1,9 @@
 """The files under the repo's configs/ (embodiments/*.yaml, train/*.yaml recipes), found from any install.
 
-configs/ has one copy, at the top of the repo; pyproject.toml ships it inside the wheel as the package data
-``lerobot_temporalflow/configs`` (``[tool.setuptools.package-dir]``). A wheel install reads that, a checkout (editable
-install, PYTHONPATH) the top-level folder. A shipped file resolves by its name from any working directory:
+The files have one copy, inside the package as ``lerobot_temporalflow/configs`` (package data in pyproject.toml, so
+the wheel and the sdist carry them); the repo's top-level ``configs`` is a relative symlink to it, the path the docs
+write. A wheel install reads the package's folder, a checkout (editable install, PYTHONPATH) the top-level spelling
+of the same folder. A shipped file resolves by its name from any working directory:
 
     lerobot-temporalflow-label ROOT libero_panda_agentview_eef_scenes.yaml
     lerobot-train --config_path=$(python -m lerobot_temporalflow.shipped_configs libero.yaml)
@@ -25,13 +26,17 @@ class ShippedConfigError(ValueError):
 
 
 def shipped_configs_dir() -> Path:
-    """The configs/ folder of this install. The wheel's copy inside the package is looked at first: next to a
-    wheel, site-packages/configs would be whatever other distribution put a folder by that name there."""
-    for d in (_PACKAGE / "configs", _PACKAGE.parent / "configs"):
-        if (d / "embodiments").is_dir():
-            return d
-    raise ShippedConfigError(f"no shipped configs/ found (looked in {_PACKAGE / 'configs'} and "
-                             f"{_PACKAGE.parent / 'configs'}): the install is missing its package data")
+    """The configs/ folder of this install: the package's own. In a checkout it is named by the top-level
+    ``configs`` symlink, the path the docs write and users see; anything else by that name next to the package is
+    not taken (next to a wheel, site-packages/configs would be whatever other distribution put a folder there)."""
+    pkg, top = _PACKAGE / "configs", _PACKAGE.parent / "configs"
+    if not (pkg / "embodiments").is_dir():
+        raise ShippedConfigError(f"no shipped configs/ found (looked in {pkg}): the install is missing its package "
+                                 "data")
+    try:
+        return top if top.is_dir() and top.resolve() == pkg.resolve() else pkg
+    except (OSError, RuntimeError):  # a symlink loop next to the package (RuntimeError before Python 3.13)
+        return pkg
 
 
 def is_shipped(path) -> bool:

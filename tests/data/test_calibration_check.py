@@ -153,8 +153,12 @@ def test_refining_a_shipped_embodiment_never_writes_into_the_package(tmp_path, m
     assert sorted(p.name for p in emb.path.parent.iterdir()) == shipped
     refined = Embodiment.load(written)  # its robot still resolves from the working directory
     assert refined.robot.num_links == emb.robot.num_links and np.allclose(refined.T_cam_from_base, T)
-    with pytest.raises(ValueError, match=r"--out .* is inside the install's shipped configs"):
-        write_refined_yaml(emb, T, None, 0.5, 0.6, out_dir=emb.path.parent)
+    # a checkout's configs/ is a symlink to lerobot_temporalflow/configs/: either spelling is the shipped folder
+    for out_dir in {emb.path.parent, emb.path.resolve().parent, REPO / "configs" / "embodiments",
+                    REPO / "lerobot_temporalflow" / "configs" / "embodiments"}:
+        with pytest.raises(ValueError, match=r"--out .* is inside the install's shipped configs"):
+            write_refined_yaml(emb, T, None, 0.5, 0.6, out_dir=out_dir)
+    assert sorted(p.name for p in emb.path.parent.iterdir()) == shipped
 
 
 def test_check_refuses_zero_frames_in_one_line(rendered_dataset, tmp_path):

@@ -1,5 +1,6 @@
 """configs/ ships with the package: every embodiment and recipe resolves by its file name from any working
-directory, in a checkout, an editable install and a wheel install (lerobot_temporalflow/shipped_configs.py)."""
+directory, in a checkout, an editable install and a wheel install (lerobot_temporalflow/shipped_configs.py). The files
+live in lerobot_temporalflow/configs/; the top-level configs is a relative symlink to them."""
 
 import fnmatch
 import json
@@ -8,7 +9,9 @@ import shutil
 import subprocess
 import sys
 import sysconfig
+import tarfile
 import tomllib
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -28,13 +31,13 @@ def test_every_shipped_file_resolves_by_name_from_another_directory(tmp_path, mo
     monkeypatch.chdir(tmp_path)
     assert shipped_names("embodiments") == EMBODIMENTS and shipped_names("train") == RECIPES
     for name in EMBODIMENTS:
-        want = REPO / "configs" / "embodiments" / name
-        assert load_embodiment(name).path.resolve() == want
+        want = REPO / "configs" / "embodiments" / name  # a checkout names them by the top-level symlink
+        assert load_embodiment(name).path == want
         assert resolve_config(f"configs/embodiments/{name}") == resolve_config(Path(name).stem) == shipped_config(name)
     for name in RECIPES:
-        assert resolve_config(name, "train").resolve() == REPO / "configs" / "train" / name
+        assert resolve_config(name, "train") == REPO / "configs" / "train" / name
     scenes = load_embodiment("libero_panda_agentview_eef_scenes.yaml")
-    assert {m.path.resolve() for m in scenes.members.values()} == {
+    assert {m.path for m in scenes.members.values()} == {
         REPO / "configs" / "embodiments" / f for f in yaml.safe_load(
             (REPO / "configs" / "embodiments" / "libero_panda_agentview_eef_scenes.yaml").read_text()
         )["scenes"]["embodiments"].values()}
@@ -77,30 +80,55 @@ def test_the_module_prints_a_recipe_path_for_lerobot_train(capsys):
     assert "shipped: embodiments/aloha_top.yaml, " in capsys.readouterr().err
 
 
+PACKAGE_CONFIGS = REPO / "lerobot_temporalflow" / "configs"
+CONFIG_FILES = sorted(p.relative_to(PACKAGE_CONFIGS).as_posix() for p in PACKAGE_CONFIGS.rglob("*")
+                      if p.is_file() and "__pycache__" not in p.parts)
+
+
+def test_the_configs_live_in_the_package_and_the_top_level_is_a_relative_symlink():
+    """The repo's top level holds no packaging file of its own (no setup.py, no MANIFEST.in): the configs are the
+    package's data, and configs/ at the top is a relative symlink, in the tree and in git (so `git archive` and a
+    clone keep it)."""
+    assert not (REPO / "setup.py").exists() and not (REPO / "MANIFEST.in").exists()
+    top = REPO / "configs"
+    assert top.is_symlink() and os.readlink(top) == "lerobot_temporalflow/configs"
+    assert top.resolve() == PACKAGE_CONFIGS.resolve() and PACKAGE_CONFIGS.is_dir() and not PACKAGE_CONFIGS.is_symlink()
+    assert shipped_configs.shipped_configs_dir() == top  # a checkout names the files by the path the docs write
+    if shutil.which("git") is None or not (REPO / ".git").exists():
+        pytest.skip("not a git checkout")
+    entry = subprocess.run(["git", "ls-files", "-s", "--", "configs"], cwd=REPO, capture_output=True, text=True,
+                           check=True).stdout.split()
+    assert entry[0] == "120000", entry  # a symlink in the index, not a folder of copies
+    target = subprocess.run(["git", "cat-file", "-p", entry[1]], cwd=REPO, capture_output=True, text=True,
+                            check=True).stdout
+    assert target == "lerobot_temporalflow/configs"
+
+
+def test_both_spellings_of_a_shipped_file_are_shipped():
+    """What refuses writing into the shipped configs (calibration_check.write_refined_yaml) asks is_shipped: the
+    top-level symlink and the package folder are the same files."""
+    for d in (REPO / "configs", PACKAGE_CONFIGS):
+        assert shipped_configs.is_shipped(d) and shipped_configs.is_shipped(d / "embodiments" / "so101_front.yaml")
+        assert shipped_configs.is_shipped(d / "embodiments" / "new_refined.yaml")  # not there yet: still inside
+    assert not shipped_configs.is_shipped(REPO) and not shipped_configs.is_shipped(REPO / "lerobot_temporalflow")
+
+
 def test_pyproject_ships_every_subpackage_and_every_config_file():
-    """The package list is explicit (pyproject.toml): a new subpackage, or a config file setup.py's globs miss, would
-    be left out of the wheel without a word."""
+    """The package list is explicit (pyproject.toml): a new subpackage, or a config file the package-data globs
+    miss, would be left out of the wheel without a word."""
     st = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
     from setuptools import find_packages
 
     found = find_packages(str(REPO), include=["lerobot_temporalflow*", "lerobot_policy_temporalflow*"])
     assert sorted(set(found) - set(st["packages"])) == []
-    # no mapping (setup.py copies configs/ into the wheel): a mapped package-dir makes the editable install noisy
+    # the flat layout said explicitly and nothing mapped: the editable install is then a plain .pth (no warning)
     assert st["package-dir"] == {"": "."}
-    globs = _setup_py_config_globs()
-    for f in sorted(p for p in (REPO / "configs").rglob("*") if p.is_file()):
-        rel = f.relative_to(REPO / "configs").as_posix()
-        assert any(fnmatch.fnmatch(rel, g) for g in globs), rel  # a file setup.py would leave out of the wheel
-    assert "graft configs" in (REPO / "MANIFEST.in").read_text().split("\n")  # and the sdist
-
-
-def _setup_py_config_globs() -> tuple[str, ...]:
-    import ast
-
-    tree = ast.parse((REPO / "setup.py").read_text())
-    (value,) = [n.value for n in ast.walk(tree) if isinstance(n, ast.Assign)
-                and any(getattr(t, "id", None) == "CONFIG_GLOBS" for t in n.targets)]
-    return ast.literal_eval(value)
+    assert CONFIG_FILES
+    for rel in CONFIG_FILES:
+        folder, name = rel.rsplit("/", 1)
+        pkg = ".".join(("lerobot_temporalflow.configs", *folder.split("/")))
+        assert pkg in st["packages"], rel  # listed, or setuptools warns that it drops the folder
+        assert any(fnmatch.fnmatch(name, g) for g in st["package-data"].get(pkg, [])), rel
 
 
 # ---------------------------------------------------------------------------------------------- installs
@@ -149,10 +177,11 @@ def test_a_wheel_install_labels_with_a_shipped_embodiment_by_name(tmp_path):
     src = tmp_path / "src"  # a copy: the build writes build/ and *.egg-info into the tree it builds
     src.mkdir()
     skip = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info")
-    for name in ("pyproject.toml", "setup.py", "MANIFEST.in", "README.md"):
+    for name in ("pyproject.toml", "README.md"):
         shutil.copy(REPO / name, src / name)
-    for name in ("configs", "lerobot_temporalflow", "lerobot_policy_temporalflow"):
+    for name in ("lerobot_temporalflow", "lerobot_policy_temporalflow"):
         shutil.copytree(REPO / name, src / name, ignore=skip)
+    (src / "configs").symlink_to(os.readlink(REPO / "configs"))  # the checkout's symlink, as a clone has it
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
     env["PYTHONNOUSERSITE"] = "1"
     elsewhere = tmp_path / "elsewhere"
@@ -162,6 +191,18 @@ def test_a_wheel_install_labels_with_a_shipped_embodiment_by_name(tmp_path):
     _run([sys.executable, *pip, "wheel", "--no-deps", "--no-index", "--no-build-isolation",
           "--check-build-dependencies", src, "-w", tmp_path / "dist"], elsewhere, env)
     (wheel,) = (tmp_path / "dist").glob("lerobot_policy_temporalflow-*.whl")
+    with zipfile.ZipFile(wheel) as z:
+        in_wheel = sorted(n.removeprefix("lerobot_temporalflow/configs/") for n in z.namelist()
+                          if n.startswith("lerobot_temporalflow/configs/"))
+    assert in_wheel == CONFIG_FILES
+    # the sdist (what `pip install <sdist>` and PyPI builds from) carries them too, inside the package
+    sdist = _run([sys.executable, "-c", "import sys; from setuptools import build_meta as b; "
+                  "print(b.build_sdist(sys.argv[1]))", tmp_path / "sdist"], src, env).strip().splitlines()[-1]
+    with tarfile.open(tmp_path / "sdist" / sdist) as t:
+        prefix = f"{sdist.removesuffix('.tar.gz')}/lerobot_temporalflow/configs/"
+        in_sdist = sorted(m.name.removeprefix(prefix) for m in t.getmembers() if m.isfile()
+                          and m.name.startswith(prefix))
+    assert in_sdist == CONFIG_FILES
     py, site = _venv(tmp_path / "wheel_venv")
     _run([py, *pip, "install", "--no-deps", "--no-index", "--ignore-installed", wheel], elsewhere, env)
 
@@ -182,7 +223,9 @@ def test_a_wheel_install_labels_with_a_shipped_embodiment_by_name(tmp_path):
     py, site = _venv(tmp_path / "editable_venv")
     _run([py, *pip, "install", "-q", "--no-deps", "--no-index", "--ignore-installed", "--no-build-isolation", "-e",
           src], elsewhere, env, quiet=True)
+    (pth,) = site.glob("__editable__*")  # a plain path line, no meta-path finder module beside it
+    assert pth.suffix == ".pth" and pth.read_text().strip() == str(src)
     seen = json.loads(_run([py, "-c", PROBE], elsewhere, env).strip().splitlines()[-1])
-    assert seen["package"] == str(src / "lerobot_temporalflow" / "__init__.py")
+    assert seen["package"] == str(src / "lerobot_temporalflow" / "__init__.py") and seen["editable"] == []
     assert seen["recipe"] == str(src / "configs" / "train" / "libero.yaml")
     assert seen["members"] and all(Path(m).parent == src / "configs" / "embodiments" for m in seen["members"])
