@@ -129,8 +129,10 @@ def diagnose_stage(run: Path, ckpt: Path, heldout: Path, a) -> dict:
     return json.loads(out.read_text())
 
 
-def eval_stage(run: Path, ckpt: Path, a) -> dict:
-    out = run / "eval"
+def eval_stage(run: Path, ckpt: Path, a, out: Path | None = None) -> dict:
+    """lerobot-eval of a checkpoint on the sweep env (into run/eval, or ``out``), its rollouts logged and read at
+    the replans."""
+    out = out or run / "eval"
     info = out / "eval_info.json"
     if not info.is_file():
         shutil.rmtree(out, ignore_errors=True)
@@ -142,6 +144,25 @@ def eval_stage(run: Path, ckpt: Path, a) -> dict:
     data = json.loads(info.read_text())
     succ = [bool(s) for task in data["per_task"] for s in task["metrics"]["successes"]]
     return {"successes": sum(succ), "n": len(succ), **replan_summary(out / "rollouts.jsonl", ckpt)}
+
+
+def success_curve(root: Path, row: str, seed: int, a) -> list[dict]:
+    """Closed-loop success and replans the right way of every saved checkpoint of a trained row-seed (the curve
+    against the training budget), each evaluated as the final one is; kept as <row>_seed<k>_curve.json."""
+    run = root / "runs" / row / f"seed{seed}"
+    kept = Path(a.results) / f"{row}_seed{seed}_curve.json" if a.results else None
+    if kept is not None and kept.is_file():
+        return json.loads(kept.read_text())
+    curve = []
+    for ckpt in sorted(p for p in (run / "train" / "checkpoints").iterdir() if p.name.isdigit()):
+        ev = eval_stage(run, ckpt / "pretrained_model", a, out=run / "curve" / ckpt.name)
+        curve.append({"step": int(ckpt.name), **ev})
+        print(f"{row} seed {seed} step {int(ckpt.name)}: success {ev['successes']}/{ev['n']}, replans the right way "
+              f"{ev.get('replans', {}).get('right_way')}/{ev.get('replans', {}).get('replans')}", flush=True)
+    if kept is not None:
+        kept.parent.mkdir(parents=True, exist_ok=True)
+        kept.write_text(json.dumps(curve, indent=1))
+    return curve
 
 
 def replan_summary(rollout_log: Path, ckpt: Path) -> dict:
@@ -406,7 +427,8 @@ def table(root: Path, results: Path | None = None) -> str:
     paths = sorted((root / "runs").glob("*/seed*/done.json"))
     oracle = [p for p in (root / "data" / ORACLE_RESULT,) if p.is_file()]
     if results is not None and Path(results).is_dir():  # kept results of other machines / sessions
-        paths += sorted(Path(results).glob("*_seed*.json"))  # after the local ones: the kept record wins
+        paths += sorted(p for p in Path(results).glob("*_seed*.json")  # after the local ones: the kept record wins
+                        if not p.name.endswith("_curve.json"))
         oracle += [p for p in (Path(results) / ORACLE_RESULT,) if p.is_file()]
     found = {}  # (row, seed) -> (result, the file it came from)
     for p in paths:
@@ -478,6 +500,17 @@ def table(root: Path, results: Path | None = None) -> str:
     compared = comparison_table(done)
     if compared:
         lines += ["", "Paired by seed and frame (the same noise and time per frame in every row):", "", compared]
+    curves = sorted(Path(results).glob("*_seed*_curve.json")) if results is not None and Path(results).is_dir() else []
+    if curves:
+        loaded = {p.name[: -len("_curve.json")]: json.loads(p.read_text()) for p in curves}
+        steps = sorted({c["step"] for curve in loaded.values() for c in curve})
+        lines += ["", "Closed loop against the training budget (success, and replans the right way, per checkpoint):",
+                  "", "| row-seed | " + " | ".join(str(s) for s in steps) + " |", "|---|" + "---|" * len(steps)]
+        for name, curve in loaded.items():
+            at = {c["step"]: c for c in curve}
+            lines.append(f"| {name} | " + " | ".join(
+                f"{at[s]['successes']}/{at[s]['n']} ({at[s]['replans']['right_way']}/{at[s]['replans']['replans']})"
+                if s in at else "–" for s in steps) + " |")
     return "\n".join(lines)
 
 
@@ -608,6 +641,8 @@ def main(argv=None):
     p.add_argument("--nice", type=int, default=10)
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--table", action="store_true", help="print the table of finished row-seeds and stop")
+    p.add_argument("--curve", action="store_true",
+                   help="closed-loop success of every saved checkpoint of the trained --rows / seeds, and stop")
     p.add_argument("--train-only", action="store_true",
                    help="train (or resume) every row-seed and stop; a later run without it measures them")
     p.add_argument("--picture", type=Path, default=None,
@@ -620,6 +655,9 @@ def main(argv=None):
     if a.picture:
         print(picture(root, a.picture))
         return None
+    if a.curve:
+        seeds = a.only_seeds if a.only_seeds is not None else range(a.seeds)
+        return [success_curve(root, row, seed, a) for row in a.rows for seed in seeds]
     if not a.train_only:
         prepare_data(root, a)
     elif not (root / "data" / "train" / "temporal_flow").is_dir():

@@ -431,6 +431,11 @@ def test_table_prints_the_paired_comparison_and_refuses_to_mix_budgets(tmp_path)
     assert line.startswith("| queries_l1 − queries_l0 | 2 | -0.0200 ± 0.1271 | 0: -0.0100 ± 0.0000 / "
                            "1: -0.0300 ± 0.0000 |")
     assert "| queries_l10 − queries_l0 | 1 | – | 1: +0.0200 ± 0.0000 |" in text  # one seed: no spread across seeds
+    curve = [{"step": 500, "successes": 0, "n": 10, "replans": {"right_way": 40, "replans": 70}},
+             {"step": 1000, "successes": 3, "n": 10, "replans": {"right_way": 61, "replans": 70}}]
+    (kept / "queries_l1_seed0_curve.json").write_text(json.dumps(curve))
+    text = exp.table(tmp_path / "out", kept)
+    assert "| row-seed | 500 | 1000 |" in text and "| queries_l1_seed0 | 0/10 (40/70) | 3/10 (61/70) |" in text
     local = tmp_path / "out" / "runs" / "pi05" / "seed0"
     local.mkdir(parents=True)
     (local / "done.json").write_text(json.dumps(_kept("pi05", 0, base.tolist(), steps=6000)))
