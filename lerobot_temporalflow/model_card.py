@@ -17,6 +17,27 @@ DISTRIBUTION = "lerobot_policy_temporalflow"
 PAPER = "TemporalFlow-VLA: Learning Physically Grounded Execution History for Long-Horizon Robot Manipulation"
 
 
+def repository_url() -> str | None:
+    """The installed distribution's `Repository` Project-URL (pyproject's [project.urls]), or None where the installed
+    metadata has none (an install made before the table existed, or no install at all)."""
+    try:
+        urls = metadata.metadata(DISTRIBUTION).get_all("Project-URL") or []
+    except metadata.PackageNotFoundError:
+        return None
+    for entry in urls:  # core metadata writes each as "label, url"
+        label, _, url = entry.partition(",")
+        if label.strip().lower() == "repository" and url.strip():
+            return url.strip()
+    return None
+
+
+def install_line(version: str) -> str:
+    """The card's pip line: the release, and the repository where the metadata names one."""
+    line = f"pip install {DISTRIBUTION}=={version}"
+    url = repository_url()
+    return f"{line}   # or from its repository: pip install git+{url}" if url else line
+
+
 def card_section(cfg) -> str:
     """Markdown for a TemporalFlowConfig: method, install, history, flow supervision."""
     try:
@@ -30,7 +51,7 @@ def card_section(cfg) -> str:
         f"plugin `{DISTRIBUTION}` {version}. Loading it needs that plugin installed next to LeRobot:",
         "",
         "```bash",
-        f"pip install {DISTRIBUTION}=={version}   # or from its repository: pip install git+<repository url>",
+        install_line(version),
         "```",
         "",
         f"- history mode: `{cfg.history_mode}`, backbone size `{cfg.model_size}`",
