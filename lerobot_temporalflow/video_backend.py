@@ -19,8 +19,6 @@ import logging
 
 logger = logging.getLogger(__name__)
 
-BACKENDS = ("torchcodec", "pyav")
-
 
 def _first_line(exc: BaseException) -> str:
     """The first sentence of an error ("Could not load libtorchcodec. Likely causes: …" -> its first four words)."""

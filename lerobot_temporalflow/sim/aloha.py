@@ -21,10 +21,10 @@ right gripper): the observation before step t, mapped to LeRobot keys by LeRobot
 lerobot-eval's env wrapper applies to gym-aloha's `pixels_agent_pos` observation), and the action of step t. The
 task string is LeRobot's reference instruction of the task (AlohaEnvConfig's, what lerobot-eval prompts with).
 
-Rendering is the cost on a CPU (software GL: ~0.6 s per 640x480 `top` frame here, and gym-aloha's own task renders
-three cameras per step); the recorder's tasks render only `top`, and only in the recorded replay. `fast_render`
-turns MuJoCo's 4x multisampling off (offsamples=0: ~2.3x faster, the frames differ from gym-aloha's by 0.6 grey
-levels on average, at edges): used by the CI test and the quickstart, not by default.
+Rendering is the cost on a CPU (software GL draws each 640x480 frame, and gym-aloha's own task renders three
+cameras per step); the recorder's tasks render only `top`, and only in the recorded replay. `fast_render` turns
+MuJoCo's 4x multisampling off (offsamples=0: faster, and the frames differ from gym-aloha's only at edges): used by
+the CI test and the quickstart, not by default. The costs, with their command: docs/results.md, "Simulators".
 """
 
 from __future__ import annotations
@@ -52,7 +52,6 @@ DURATION = 400  # control steps per scripted demo: ACT's episode length, LeRobot
 WIDTH, HEIGHT = 640, 480  # gym-aloha's observation size (the public datasets' top camera)
 CAMERA = "top"
 CAMERA_KEY = f"observation.images.{CAMERA}"
-ARM_BODIES = ("vx300s_left", "vx300s_right")  # the two kinematic chains under the world body
 # lerobot/aloha_sim_* `names` of observation.state / action (gym_aloha.constants.JOINTS, "arm_" dropped)
 MOTORS = [f"{side}_{j}" for side in ("left", "right") for j in
           ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper")]
@@ -371,7 +370,8 @@ def main(argv=None) -> int:
     r.add_argument("--max-attempts", type=int, default=None)
     r.add_argument("--duration", type=int, default=DURATION, help="control steps per demo (50 Hz)")
     r.add_argument("--images", action="store_true", help="store PNG frames instead of video")
-    r.add_argument("--fast-render", action="store_true", help="no 4x multisampling (~2.3x faster renders)")
+    r.add_argument("--fast-render", action="store_true",
+                   help="no 4x multisampling (faster renders; edges differ from gym-aloha's)")
     r.add_argument("--overwrite", action="store_true")
     r.add_argument("--label", action="store_true", help="label with configs/embodiments/aloha_top.yaml afterwards")
     r.add_argument("--no-progress", action="store_true")
