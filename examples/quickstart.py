@@ -3,10 +3,10 @@
 SO-101 pick-and-place in MuJoCo (CPU-friendly): record scripted demonstrations as a LeRobotDataset v3, label them
 with robot-surface flow (configs/embodiments/so101_front.yaml), train the tiny TemporalFlow model with
 `lerobot-train --policy.type=temporalflow`, evaluate it with `lerobot-eval --env.type=so101_pickplace`, draw the
-flow field and write outputs/quickstart/report.md. Measured on a quiet 2-core CPU at the default 300 steps: 4.2 min
-after install (record 38 s, label 8 s, train 163 s, eval 33 s).
+flow field and write outputs/quickstart/report.md. Its wall time per stage, with the machine it was measured on:
+docs/results.md, "End-to-end runs".
 
-LIBERO end to end (slower: LIBERO renders at 2-4 steps/s here): examples/libero_end_to_end.py.
+LIBERO end to end (slower: LIBERO renders every step): examples/libero_end_to_end.py.
 """
 
 from __future__ import annotations

@@ -57,7 +57,7 @@ def backbone_size(model_size: str, paligemma_variant: str, action_expert_variant
             vision=VisionSize(hidden=192, layers=4, heads=4, mlp=768),
             vocab_size=1024,
         )
-    if model_size == "tiny":  # CPU tests: builds in ~1 s, forward+backward at batch 2 in well under 2 s
+    if model_size == "tiny":  # CPU tests: small enough to build and train a step in a test's time
         return BackboneSize(
             vlm=GemmaConfig(width=64, depth=2, mlp_dim=128, num_heads=8, num_kv_heads=1, head_dim=16),
             expert=GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=8, num_kv_heads=1, head_dim=16),

@@ -90,7 +90,9 @@ class TemporalFlowPytorch(PI05Pytorch):
                     "at full size; 4 of small's 4 layers keeps 1; tiny has 1 layer: 1)"
                 )
         vlm_width = self.paligemma_with_expert.paligemma.config.text_config.hidden_size
-        # Lives inside self.model so LeRobot's "model." key prefixing keeps it (notes: strict-load trap).
+        # Lives inside self.model: PI05Policy.from_pretrained prefixes "model." to every saved key without it
+        # (_convert_openpi_state_dict) and loads strictly, so a module beside self.model would not load
+        # (tests/policy/test_policy.py::test_save_and_load_round_trip_is_exact).
         self.temporal = TemporalPathway(config, vlm_width) if config.uses_history else None
         self._layouts: dict[tuple, TokenLayout] = {}  # root host layouts by shape (see _layout)
 

@@ -1,8 +1,7 @@
 import os
 import sys
 
-# one BLAS/OpenMP thread: the 2-core CI box is shared, and threaded BLAS on small matmuls is 10-25x slower under
-# contention (notes/flow-label-rendering §6)
+# one BLAS/OpenMP thread: the 2-core CI box is shared, and threaded BLAS on small matmuls only contends for its cores
 for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
     os.environ.setdefault(_v, "1")
 os.environ.setdefault("MUJOCO_GL", "egl")

@@ -136,7 +136,7 @@ def _set_single_thread():
     try:
         import torch
 
-        torch.set_num_threads(1)  # batched FK is ~10x slower with 2 threads under contention (notes §6)
+        torch.set_num_threads(1)  # one process per core: a second torch thread per worker only contends for the cores
     except ImportError:
         pass
 

@@ -1,4 +1,4 @@
-"""Independent reference for the flow labels, built on MuJoCo alone (notes/flow-label-rendering §4): the test oracle
+"""Independent reference for the flow labels, built on MuJoCo alone: the test oracle (tests/flow/test_oracle.py)
 and the baseline of benchmarks/labels.py. Also a way to check a new MJCF/URDF embodiment against MuJoCo's own
 renderer.
 
@@ -46,7 +46,8 @@ class MujocoOracle:
         self.qadr = [m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in joint_names]
         self.renderer = mujoco.Renderer(m, size, size)
         self.opt = mujoco.MjvOption()
-        self.opt.sitegroup[:] = 0  # robosuite's grip_site_cylinder would occlude the gripper (notes §4 traps)
+        # robosuite's grip_site_cylinder (models/assets/grippers/panda_gripper.xml) would occlude the gripper
+        self.opt.sitegroup[:] = 0
         if visual_group is not None:
             self.opt.geomgroup[:] = 0
             self.opt.geomgroup[visual_group] = 1

@@ -29,7 +29,9 @@ class ImageTransform:
 
     ops: applied in order to the native image (the one K and the extrinsics describe, OpenCV axes) before the
         resize-with-pad. "rot90" is counter-clockwise like `np.rot90(img)`, "rot270" clockwise; "flip_h" mirrors
-        left-right. LeRobot's LIBERO frames are `("flip_h",)` relative to the pinhole image (notes/simulators §1.4).
+        left-right. LeRobot's LIBERO frames are `("flip_h",)` relative to the pinhole image: MuJoCo renders bottom-up
+        (raw = pinhole[::-1]) and LeRobot's `LiberoProcessorStep` (lerobot/processor/env_processor.py) flips H and W;
+        tests/sim/test_libero.py checks the silhouette in that orientation.
     size: side of the square policy plane (pi05: 224).
     """
 

@@ -2,10 +2,11 @@
 robot source pixel p its 3-D surface intersection and owning link").
 
 A z-buffer triangle rasterizer in numba, rendering directly at 224x224 with the policy-plane intrinsics (exact for a
-pinhole, 2-3x cheaper than render-then-resize; notes/flow-label-rendering §3). Per pixel it returns the owning link and
-the surface point *in that link's frame* (perspective-correct barycentrics of the winning triangle at the pixel
-centre), so transporting a point to another time is one projection with that time's link->image matrix, and the
-5 mm residual test needs no inverse transform (a rigid motion preserves distances).
+pinhole, and cheaper than rendering at the camera's size and resizing: one raster, no resample; the mapping is
+flow/policy_plane.py's, pinned to pi05's preprocessing by tests/flow/test_policy_plane.py). Per pixel it returns the
+owning link and the surface point *in that link's frame* (perspective-correct barycentrics of the winning triangle at
+the pixel centre), so transporting a point to another time is one projection with that time's link->image matrix, and
+the 5 mm residual test needs no inverse transform (a rigid motion preserves distances).
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ def _project_vertices(verts, vlink, link_P, sx, sy, sw, ipix):
 @numba.njit(cache=True, nogil=True)
 def _candidates(faces, ipix, sw, znear, out):
     """Branch-free first pass: indices of faces whose bbox holds a pixel centre and that lie in front of the camera.
-    Most triangles at 224² are sub-pixel; a compacting loop without branches rejects them ~2x faster."""
+    Most triangles at 224² are sub-pixel; a compacting loop rejects them with no branch to mispredict."""
     n = 0
     for f in range(faces.shape[0]):
         a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]

@@ -28,7 +28,7 @@ def weld(V: np.ndarray, F: np.ndarray):
     triangles."""
     U, first, inv = np.unique(V, axis=0, return_index=True, return_inverse=True)
     # keep file order (np.unique sorts by coordinate): faces then touch nearby vertices, which keeps the rasterizer's
-    # per-face vertex gathers in cache (~2x faster face loop)
+    # per-face vertex gathers in cache
     order = np.argsort(first)
     rank = np.empty(len(order), np.int64)
     rank[order] = np.arange(len(order))

@@ -181,7 +181,7 @@ def init_state_ids(seed: int, n: int, n_states: int = 50) -> list[int]:
 
 def dry_run(task: str, init_ids: list[int], max_steps: int | None = None) -> list[dict]:
     """Physics-only rollouts (no cameras) of the scripted policy: the same sim, controller and reset sequence as the
-    recorder, ~50x faster, for measuring the policy's success rate over many layouts."""
+    recorder without rendering (the recorder's cost), for measuring the policy's success rate over many layouts."""
     ensure_setup()
     from lerobot.sim.integrations.libero import (
         TASK_SUITE_MAX_STEPS,

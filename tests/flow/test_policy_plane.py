@@ -56,7 +56,8 @@ def test_projected_points_land_where_pi05_preprocessing_puts_them(W, H, ops):
     np.testing.assert_allclose(found, expected, atol=0.08)  # bilinear resampling of a Gaussian: centroid bias << 0.1 px
 
 
-def test_resize_with_pad_geometry_matches_the_notes_formula():
+def test_resize_with_pad_geometry_matches_pi05_resize_with_pad_formula():
+    # lerobot/policies/common/vla_utils.py resize_with_pad_torch:
     # u' = u * rW / W + (224 - rW) // 2 with rW = int(W / max(W / 224, H / 224))
     m = policy_plane_mapping(320, 240)
     np.testing.assert_array_equal(m.A, [[0.7, 0, 0], [0, 0.7, 28], [0, 0, 1]])

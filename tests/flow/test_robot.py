@@ -56,7 +56,8 @@ def test_libero_panda_is_arm_plus_gripper_visual_geometry(panda):
         "gripper0_finger_joint1",
         "gripper0_finger_joint2",
     ]
-    assert len(panda.faces) == 134924  # robosuite Panda visual meshes + PandaGripper (notes §5)
+    # robosuite's Panda visual meshes + PandaGripper (models/assets/robots/panda/robot.xml, grippers/panda_gripper.xml)
+    assert len(panda.faces) == 134924
 
 
 def test_missing_mesh_names_the_link_and_the_paths_tried(toy_urdf):

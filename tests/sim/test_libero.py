@@ -129,7 +129,7 @@ def test_shipped_embodiment_matches_the_running_env(spatial_env):
     assert sl.calibration_mismatch(sl.EMBODIMENT_YAML, calib) == []
     with pytest.raises(sl.LiberoSetupError, match="already imported"):
         sl.use_config_dir(Path("/nonexistent/elsewhere"))  # LIBERO is imported by now, with another config dir
-    # the numbers the notes and LeRobot's docs state for this camera (fovy 45° at 256²)
+    # agentview at LeRobot's 256²: fovy 45° (MuJoCo's default, LIBERO's _setup_camera sets none); robot0_base's place
     np.testing.assert_allclose(calib["cameras"]["agentview"]["K"][0, 0], 128 / np.tan(np.deg2rad(22.5)), atol=1e-9)
     np.testing.assert_allclose(calib["T_world_base"][:3, 3], [-0.66, 0.0, 0.912], atol=1e-6)
 

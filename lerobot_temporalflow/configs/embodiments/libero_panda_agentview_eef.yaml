@@ -44,7 +44,8 @@ camera:
   # base (robot0_base, world pos [-0.66, 0, 0.912], identity rotation) -> agentview camera, OpenCV axes.
   # agentview pose from libero/envs/problems/libero_tabletop_manipulation.py::_setup_camera
   # (pos [0.65861, 0, 1.61035], quat wxyz [0.63802, 0.30485, 0.30485, 0.63802]), MuJoCo camera -> OpenCV by
-  # diag(1, -1, -1); matches the running env's get_camera_extrinsic_matrix (notes/simulators-offline §1.4).
+  # diag(1, -1, -1); matches the running env's get_camera_extrinsic_matrix
+  # (`python -m lerobot_temporalflow.sim.libero calibrate --check`, tests/sim/test_libero.py).
   T_cam_from_base:
     - [-7.2681845033e-08, 1, -1.52115265972e-07, 2.02068938069e-07]
     - [0.628266450411, -7.2681845033e-08, -0.777998243757, -0.285125326495]
