@@ -165,6 +165,26 @@ def success_curve(root: Path, row: str, seed: int, a) -> list[dict]:
     return curve
 
 
+def refresh_replans(root: Path, a) -> None:
+    """so101_sweep.replan_directions again over the rollout logs the finished row-seeds and the oracle wrote (after a
+    change to how a replan is read: the rollouts themselves are not re-run); rewrites their results in place."""
+    from lerobot_temporalflow.sim.so101_sweep import replan_directions
+
+    for done in sorted((root / "runs").glob("*/seed*/done.json")):
+        result = json.loads(done.read_text())
+        ckpt = done.parent / "train" / "checkpoints" / "last" / "pretrained_model"
+        result["eval"].update(replan_summary(done.parent / "eval" / "rollouts.jsonl", ckpt))
+        for path in (done, kept_result(a, result["row"], result["seed"])):
+            if path is not None and path.is_file():
+                path.write_text(json.dumps(result, indent=1))
+    oracle_log = root / "data" / "oracle_rollouts.jsonl"
+    for path in (root / "data" / ORACLE_RESULT, Path(a.results) / ORACLE_RESULT if a.results else None):
+        if path is not None and path.is_file() and oracle_log.is_file():
+            found = json.loads(path.read_text())
+            found["replans"] = {k: v for k, v in replan_directions(oracle_log, 16).items() if k != "records"}
+            path.write_text(json.dumps(found, indent=1))
+
+
 def replan_summary(rollout_log: Path, ckpt: Path) -> dict:
     """so101_sweep.replan_directions of an eval's rollouts at the checkpoint's replan interval, without the
     per-replan records (the rollout log keeps them)."""
@@ -189,7 +209,8 @@ def oracle_stage(root: Path, a) -> dict:
             found = json.loads(path.read_text())
             if found["n"] == a.oracle_episodes:
                 return found
-    res = single_frame_oracle_success(a.oracle_episodes, seed=a.eval_seed, episode_length=a.eval_length)
+    res = single_frame_oracle_success(a.oracle_episodes, seed=a.eval_seed, episode_length=a.eval_length,
+                                      rollout_log=root / "data" / "oracle_rollouts.jsonl")
     out.write_text(json.dumps(res, indent=1))
     if kept is not None:
         kept.parent.mkdir(parents=True, exist_ok=True)
@@ -463,11 +484,12 @@ def table(root: Path, results: Path | None = None) -> str:
         lo, hi = wilson_interval(o["successes"], o["n"])
         lines[-1] += (f" Closed-loop ceiling of a single-frame policy (the Bayes single-frame sampler acting through "
                       f"LeRobot's eval loop): {o['successes']}/{o['n']} [{lo:.2f}, {hi:.2f}], "
-                      f"{o['replans']['right_way']}/{o['replans']['replans']} replans the right way.")
+                      f"{o['replans']['right_way']}/{o['replans']['replans']} replans the right way, ends reached at "
+                      f"{o['replans'].get('reached', '–')}/{o['replans']['turns']} of the replans that turn.")
     lines += ["",
         "| row | seeds | FM loss, primary | per seed (below the bound) | minus the bound, per seed (95 % across "
         "episodes) | minus the bound, across seeds (95 %) | FM loss, other | FM loss, pre-roll | sampled chunk "
-        "error, primary | removed | swapped | other episode | EPE t-8 / zero px | replans the right way | "
+        "error, primary | removed | swapped | other episode | EPE t-8 / zero px | replans the right way, ends reached | "
         "success (Wilson 95 %) | train min |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
@@ -489,7 +511,8 @@ def table(root: Path, results: Path | None = None) -> str:
         across = "{:+.4f} ± {:.4f}".format(*t_interval(means)) if len(means) > 1 else "–"
         pre = [r["heldout"]["pre_roll"]["flow_matching_loss"] for r in rs if "pre_roll" in r["heldout"]]
         replans = [r["eval"]["replans"] for r in rs if "replans" in r["eval"]]
-        right = (f"{sum(p['right_way'] for p in replans)}/{sum(p['replans'] for p in replans)}" if replans else "–")
+        right = (f"{sum(p['right_way'] for p in replans)}/{sum(p['replans'] for p in replans)}, ends reached "
+                 f"{sum(p.get('reached', 0) for p in replans)}/{sum(p['turns'] for p in replans)}" if replans else "–")
         lines.append(
             f"| {row} | {len(rs)} | {interval(prim_fm)} | "
             f"{' / '.join(f'{v:.4f}' for v in prim_fm)} ({below}/{len(rs)}) | {excess_s} | {across} | "
@@ -641,6 +664,8 @@ def main(argv=None):
     p.add_argument("--nice", type=int, default=10)
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--table", action="store_true", help="print the table of finished row-seeds and stop")
+    p.add_argument("--replans", action="store_true",
+                   help="re-read the kept rollout logs of finished row-seeds (and the oracle's) at the replans, and stop")
     p.add_argument("--curve", action="store_true",
                    help="closed-loop success of every saved checkpoint of the trained --rows / seeds, and stop")
     p.add_argument("--train-only", action="store_true",
@@ -655,6 +680,8 @@ def main(argv=None):
     if a.picture:
         print(picture(root, a.picture))
         return None
+    if a.replans:
+        return refresh_replans(root, a)
     if a.curve:
         seeds = a.only_seeds if a.only_seeds is not None else range(a.seeds)
         return [success_curve(root, row, seed, a) for row in a.rows for seed in seeds]

@@ -571,14 +571,34 @@ def single_frame_bound(root, train_root=None, normalize=None, chunk_size: int = 
 
 
 # ----------------------------------------------------------------------------------------------- closed loop
+def demo_continuation(here: float, direction: int, n: int, stroke_frames: int = STROKE_FRAMES) -> tuple[np.ndarray, int]:
+    """(n,) the pan targets the demonstration takes from the profile pose nearest ``here`` going ``direction``: on
+    to that end, then back; and the number of steps until it is at the end."""
+    profile = pan_profile(stroke_frames)
+    k = int(np.argmin(np.abs(profile - here)))
+    to_end = (stroke_frames - k) if direction > 0 else k
+    path, d = [], direction
+    for _ in range(n):
+        if not 0 <= k + d <= stroke_frames:
+            d = -d  # the end: the next stroke goes back
+        k += d
+        path.append(profile[k])
+    return np.asarray(path), to_end
+
+
 def replan_directions(rollout_log, n_action_steps: int, stroke_frames: int = STROKE_FRAMES) -> dict:
     """What the policy did at each replan of the rollouts in ``rollout_log`` (SO101SweepEnv's JSON lines): a chunk
     starts every ``n_action_steps`` steps (LeRobot's action queue). Per replan away from an end (where the frame
-    alone tells the way): ``right_way``, whether the chunk's first commanded pan moves toward the end the task needs
-    next; and, where the demonstration would turn inside the chunk, ``turn_offset``: the chunk step at which the
-    commanded pan turns minus the step at which the demonstration from the same pan reaches the end (negative: turns
-    early; the chunk's length when it never turns). Returns the per-replan records and their summary."""
-    profile = pan_profile(stroke_frames)
+    alone tells the way):
+
+    - ``right_way``: the executed chunk of commanded pans is nearer (squared distance) to the demonstration's
+      continuation toward the end the task needs next than to the continuation the other way (demo_continuation);
+      the nearer demo, not the first step's sign, so that sampling noise on one step does not decide it;
+    - ``error``: its mean squared distance to the right-way continuation (radians²): how precisely it is executed;
+    - where the demonstration turns inside the chunk: ``turn_offset``, the chunk step after its extreme pan toward
+      the needed end minus the demonstration's (negative: turns early), and ``reached``, whether the chunk came
+      within END_TOLERANCE of that end (what success counts).
+    Returns the per-replan records and their summary."""
     records = []
     for episode, line in enumerate(Path(rollout_log).read_text().splitlines()):
         ep = json.loads(line)
@@ -588,22 +608,22 @@ def replan_directions(rollout_log, n_action_steps: int, stroke_frames: int = STR
             here, goal = pan[start], next_end[start]
             if abs(here - goal) <= END_TOLERANCE or abs(here + goal) <= END_TOLERANCE:
                 continue  # at an end: one way only, no history needed
-            need = np.sign(goal - here)
-            rec = {"episode": episode, "step": start, "pan": float(here), "right_way": bool(np.sign(chunk[0] - here) == need)}
-            # the demonstration from this pan: the profile index nearest to it, then on to the end
-            k = int(np.argmin(np.abs(profile - here)))
-            to_end = (stroke_frames - k) if need > 0 else k  # steps until the demo's pan is at the end
-            if rec["right_way"] and to_end < len(chunk):
-                moves = np.sign(np.diff(np.concatenate([[here], chunk])))  # (chunk,) direction of each step
-                against = np.flatnonzero(moves == -need)
-                turn = int(against[0]) if len(against) else len(chunk)
-                rec["turn_offset"] = turn - to_end
+            need = int(np.sign(goal - here))
+            right, to_end = demo_continuation(here, need, len(chunk), stroke_frames)
+            wrong, _ = demo_continuation(here, -need, len(chunk), stroke_frames)
+            error = float(np.mean((chunk - right) ** 2))
+            rec = {"episode": episode, "step": start, "pan": float(here), "error": error,
+                   "right_way": bool(error < np.mean((chunk - wrong) ** 2))}
+            if to_end < len(chunk):
+                rec["turn_offset"] = int(np.argmax(need * chunk)) + 1 - to_end
+                rec["reached"] = bool(np.min(np.abs(chunk - goal)) <= END_TOLERANCE)
             records.append(rec)
     right = [r["right_way"] for r in records]
     offsets = [r["turn_offset"] for r in records if "turn_offset" in r]
     return {"replans": len(records), "right_way": int(sum(right)),
+            "chunk_rmse_rad": float(np.sqrt(np.mean([r["error"] for r in records]))) if records else float("nan"),
             "turn_offset_mean": float(np.mean(offsets)) if offsets else float("nan"), "turns": len(offsets),
-            "records": records}
+            "reached": int(sum(r["reached"] for r in records if "reached" in r)), "records": records}
 
 
 def single_frame_oracle_success(n_episodes: int, n_action_steps: int = 16, seed: int = 100_000,

@@ -345,16 +345,31 @@ def test_replan_directions_reads_the_way_and_the_turn_of_each_chunk(tmp_path):
         if abs(p - env_end) <= so101_sweep.END_TOLERANCE:
             env_end = -env_end
     good["next_end"] = ends_after
-    bad = dict(good, target_pan=(2 * pan[:-1] - pan[1:]).tolist())  # every command the opposite way
+    # every chunk the twin's: the demonstration's next 16 targets from the same pose going the other way
+    twin_chunks = np.asarray(good["target_pan"]).copy()
+    for start in range(0, len(pan) - 1, 16):
+        _, k, direction = pose_index(start)
+        twins = [t for t in range(len(pan) - 1) if pose_index(t)[1:] == (k, -direction)]
+        if twins:
+            t = twins[0]
+            twin_chunks[start: start + 16] = pan[np.minimum(np.arange(t + 1, t + 17), len(pan) - 1)][
+                : len(twin_chunks[start: start + 16])]
+    bad = dict(good, target_pan=twin_chunks.tolist())
     log = tmp_path / "rollouts.jsonl"
     log.write_text(json.dumps(good) + "\n" + json.dumps(bad) + "\n")
     res = so101_sweep.replan_directions(log, 16)
     first = [r for r in res["records"] if r["episode"] == 0]
     second = [r for r in res["records"] if r["episode"] == 1]
     assert first and all(r["right_way"] for r in first) and not any(r["right_way"] for r in second)
-    turns = [r["turn_offset"] for r in first if "turn_offset" in r]
-    assert turns and all(abs(o) <= 1 for o in turns)  # on the demonstration's own turn (the end tolerance: 1 step)
+    turns = [r for r in first if "turn_offset" in r]
+    assert turns and all(r["turn_offset"] == 0 and r["reached"] for r in turns)  # the demonstration's own turn
+    assert all(r["error"] < 1e-20 for r in first) and all(r["error"] > 1e-3 for r in second)
     assert res["replans"] == len(first) + len(second) and res["right_way"] == len(first)
+    # sampling noise on single steps does not flip the way: the nearer continuation decides, not the first step
+    rng = np.random.default_rng(0)
+    noisy = dict(good, target_pan=(pan[1:] + 0.05 * rng.normal(size=len(pan) - 1)).tolist())
+    log.write_text(json.dumps(noisy) + "\n")
+    assert so101_sweep.replan_directions(log, 16)["right_way"] == len(first)
 
 
 def test_single_frame_oracle_runs_through_lerobots_eval_loop(tmp_path):
