@@ -487,7 +487,11 @@ sys.argv = ["lerobot-temporalflow-serve", *sys.argv[2:]]
 from lerobot_temporalflow.inference.remote_server import main
 main()
 """
-SLOW_S = 1.2  # inside the horizon: 16 actions at 5 Hz = 3.2 s
+# The injected delay must leave the whole turnaround (delay + inference) well inside the horizon (16 actions at 5 Hz =
+# 3.2 s): in chunk mode LeRobot's client asks for delay = ceil(turnaround / tick) steps (execution.estimate_delay,
+# unbounded) and the server refuses any delay past prediction_steps ("Invalid RTC delay"). CI measured 3.8 s turnaround
+# with 1.2 s injected on a loaded 2-core box; 0.4 s still makes every chunk late (> 1 tick) with 2.8 s of headroom.
+SLOW_S = 0.4
 
 
 @pytest.mark.slow
@@ -533,11 +537,14 @@ def test_server_killed_then_restarted_slow(checkpoint, lab, reference_runner, tm
     try:
         episode2 = [scene_frame(s) for s in scene_steps(60)[20:60]]  # another episode: other frames from tick 0
         engine = engine_for(srv.endpoint, robot_tls(lab), refill_seconds=2.0, action_starvation_grace_s=10.0)
+        accepts = record_accepts(engine)
         try:
             records, dispatched = run_episode(engine, episode2)
         finally:
             engine.stop()
         assert not engine.failed, engine.failure_traceback
+        # the delay is real: merged chunks arrived with their first actions already past (trimmed, aligned)
+        assert any(m["trimmed_actions"] > 0 for _, m in accepts[1:]), accepts
         assert len(records) >= 3 and dispatched, (records, dispatched)
         tick0, sent0, _ = records[0]
         assert tick0 == 0 and sent0[f"{HEAD}.history_is_pad"].tolist() == [True, True]
