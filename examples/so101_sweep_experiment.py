@@ -61,8 +61,20 @@ ROWS = {
     "multi_frame": ("multi_frame", None, None),
     "mem": ("mem", None, (3, 8)),
     "queries_l10": ("queries", 10.0, None),
+    "pi05_ema": ("none", None, None),
+    "queries_l1_ema": ("queries", 1.0, None),
 }
-SINGLE_FRAME_ROWS = ("pi05",)
+# Rows trained with an exponential moving average of the weights (LeRobot's --ema.type: warmup, the Diffusion Policy
+# reference's schedule) and measured with the averaged weights (pretrained_model_ema/); their live weights are the
+# row without the suffix, bit for bit (the average changes no training step).
+EMA_ROWS = ("pi05_ema", "queries_l1_ema")
+SINGLE_FRAME_ROWS = ("pi05", "pi05_ema")
+
+
+def weights_dir(row: str) -> str:
+    """The checkpoint folder a row is measured with: LeRobot writes the EMA weights next to the live ones."""
+    return "pretrained_model_ema" if row in EMA_ROWS else "pretrained_model"
+
 TRAIN_LOG_TIME = "%Y%m%d-%H%M%S"  # train.<start>.log: one log per lerobot-train attempt (training_seconds reads it)
 T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
 
@@ -76,7 +88,7 @@ def train_stage(run: Path, train_root: Path, row: str, seed: int, a) -> Path:
     done = last / "pretrained_model" / "model.safetensors"
     step_file = last / "training_state" / "training_step.json"
     if done.is_file() and json.loads(step_file.read_text())["step"] >= a.steps:
-        return last / "pretrained_model"
+        return last / weights_dir(row)
     log = run / f"train.{time.strftime(TRAIN_LOG_TIME)}.log"
     if done.is_file():  # a checkpoint before the end: LeRobot's own resume
         cmd = [str(VENV_BIN / "lerobot-train"), f"--config_path={last / 'pretrained_model' / 'train_config.json'}",
@@ -94,11 +106,13 @@ def train_stage(run: Path, train_root: Path, row: str, seed: int, a) -> Path:
                  f"--save_freq={min(a.save_every, a.steps)}"]
         if lam is not None:
             extra.append(f"--policy.flow_loss_weight={lam}")
+        if row in EMA_ROWS:
+            extra.append("--ema.type=warmup")
         cmd = tiny_train_argv(train_root, out, steps=a.steps, batch_size=a.batch_size, seed=seed, extra=extra)
     run_logged(["nice", "-n", str(a.nice), *cmd], log)
     if not done.is_file():
         raise RuntimeError(f"{row} seed {seed}: lerobot-train wrote no checkpoint at {done}; see {log}")
-    return last / "pretrained_model"
+    return last / weights_dir(row)
 
 
 def training_seconds(run: Path) -> float:
@@ -129,21 +143,57 @@ def diagnose_stage(run: Path, ckpt: Path, heldout: Path, a) -> dict:
     return json.loads(out.read_text())
 
 
-def eval_stage(run: Path, ckpt: Path, a, out: Path | None = None) -> dict:
+def eval_stage(run: Path, ckpt: Path, a, out: Path | None = None, policy_overrides: dict | None = None) -> dict:
     """lerobot-eval of a checkpoint on the sweep env (into run/eval, or ``out``), its rollouts logged and read at
-    the replans."""
+    the replans. ``policy_overrides``: eval-time ``--policy.<name>=<value>`` settings (EVAL_SETTINGS)."""
     out = out or run / "eval"
     info = out / "eval_info.json"
+    overrides = policy_overrides or {}
     if not info.is_file():
         shutil.rmtree(out, ignore_errors=True)
         run_logged(["nice", "-n", str(a.nice), str(VENV_BIN / "lerobot-eval"), f"--policy.path={ckpt}",
-                    "--policy.device=cpu", "--env.type=so101_sweep", f"--env.episode_length={a.eval_length}",
+                    "--policy.device=cpu", *(f"--policy.{k}={v}" for k, v in overrides.items()),
+                    "--env.type=so101_sweep", f"--env.episode_length={a.eval_length}",
                     f"--env.rollout_log={out / 'rollouts.jsonl'}",
                     f"--eval.n_episodes={a.eval_episodes}", "--eval.batch_size=1", "--eval.use_async_envs=false",
-                    f"--seed={a.eval_seed}", f"--output_dir={out}"], run / "eval.log")
+                    f"--seed={a.eval_seed}", f"--output_dir={out}"], out.parent / f"{out.name}.log")
     data = json.loads(info.read_text())
     succ = [bool(s) for task in data["per_task"] for s in task["metrics"]["successes"]]
-    return {"successes": sum(succ), "n": len(succ), **replan_summary(out / "rollouts.jsonl", ckpt)}
+    return {"successes": sum(succ), "n": len(succ),
+            **replan_summary(out / "rollouts.jsonl", ckpt, overrides.get("n_action_steps"))}
+
+
+# Eval-time settings of a trained checkpoint that need no retraining: more denoising steps (does the Euler
+# discretisation make the chunks rough?) and replanning every 4 steps instead of every 16 (does acting on fresher
+# frames correct a chunk's error?). name -> --policy.* overrides.
+EVAL_SETTINGS = {
+    "denoise_50": {"num_inference_steps": 50},
+    "replan_every_4": {"n_action_steps": 4},
+}
+
+
+def eval_settings(root: Path, row: str, seed: int, a) -> dict:
+    """The final checkpoint of a finished row-seed under every EVAL_SETTINGS entry (the trained setting is its eval
+    stage's), each as the eval stage runs; kept as <row>_seed<k>_settings.json."""
+    run = root / "runs" / row / f"seed{seed}"
+    kept = Path(a.results) / f"{row}_seed{seed}_settings.json" if a.results else None
+    found = json.loads(kept.read_text()) if kept is not None and kept.is_file() else {}
+    ckpt = run / "train" / "checkpoints" / "last" / weights_dir(row)
+    for name, overrides in EVAL_SETTINGS.items():
+        if name in found:
+            continue
+        if not ckpt.is_dir():
+            raise SystemExit(f"--eval-settings: {row} seed {seed} has no trained checkpoint at {ckpt}")
+        found[name] = {"overrides": overrides, **eval_stage(run, ckpt, a, out=run / "settings" / name,
+                                                            policy_overrides=overrides)}
+        r = found[name]
+        print(f"{row} seed {seed} {name}: success {r['successes']}/{r['n']}, replans the right way "
+              f"{r['replans']['right_way']}/{r['replans']['replans']}, roughness {r['replans']['roughness_rad']:.3f} "
+              f"rad", flush=True)
+        if kept is not None:
+            kept.parent.mkdir(parents=True, exist_ok=True)
+            kept.write_text(json.dumps(found, indent=1))
+    return found
 
 
 def success_curve(root: Path, row: str, seed: int, a) -> list[dict]:
@@ -155,7 +205,7 @@ def success_curve(root: Path, row: str, seed: int, a) -> list[dict]:
         return json.loads(kept.read_text())
     curve = []
     for ckpt in sorted(p for p in (run / "train" / "checkpoints").iterdir() if p.name.isdigit()):
-        ev = eval_stage(run, ckpt / "pretrained_model", a, out=run / "curve" / ckpt.name)
+        ev = eval_stage(run, ckpt / weights_dir(row), a, out=run / "curve" / ckpt.name)
         curve.append({"step": int(ckpt.name), **ev})
         print(f"{row} seed {seed} step {int(ckpt.name)}: success {ev['successes']}/{ev['n']}, replans the right way "
               f"{ev.get('replans', {}).get('right_way')}/{ev.get('replans', {}).get('replans')}", flush=True)
@@ -166,35 +216,45 @@ def success_curve(root: Path, row: str, seed: int, a) -> list[dict]:
 
 
 def refresh_replans(root: Path, a) -> None:
-    """so101_sweep.replan_directions again over the rollout logs the finished row-seeds and the oracle wrote (after a
-    change to how a replan is read: the rollouts themselves are not re-run); rewrites their results in place."""
+    """so101_sweep.replan_directions again over the rollout logs the finished row-seeds, their budget curves and the
+    oracle wrote (after a change to how a replan is read: the rollouts themselves are not re-run); rewrites their
+    results in place."""
     from lerobot_temporalflow.sim.so101_sweep import replan_directions
 
     for done in sorted((root / "runs").glob("*/seed*/done.json")):
         result = json.loads(done.read_text())
-        ckpt = done.parent / "train" / "checkpoints" / "last" / "pretrained_model"
+        ckpt = done.parent / "train" / "checkpoints" / "last" / weights_dir(result["row"])
         result["eval"].update(replan_summary(done.parent / "eval" / "rollouts.jsonl", ckpt))
         for path in (done, kept_result(a, result["row"], result["seed"])):
             if path is not None and path.is_file():
                 path.write_text(json.dumps(result, indent=1))
+    for curve_file in sorted(Path(a.results).glob("*_seed*_curve.json")) if a.results else ():
+        row, seed = curve_file.name[: -len("_curve.json")].rsplit("_seed", 1)
+        run = root / "runs" / row / f"seed{seed}"
+        curve = json.loads(curve_file.read_text())
+        for point in curve:
+            name = f"{point['step']:06d}"
+            point.update(replan_summary(run / "curve" / name / "rollouts.jsonl",
+                                        run / "train" / "checkpoints" / name / weights_dir(row)))
+        curve_file.write_text(json.dumps(curve, indent=1))
     oracle_log = root / "data" / "oracle_rollouts.jsonl"
     for path in (root / "data" / ORACLE_RESULT, Path(a.results) / ORACLE_RESULT if a.results else None):
         if path is not None and path.is_file() and oracle_log.is_file():
             found = json.loads(path.read_text())
-            found["replans"] = {k: v for k, v in replan_directions(oracle_log, 16).items() if k != "records"}
+            # the oracle replans as the rows do (so101_sweep.single_frame_oracle_success's n_action_steps)
+            found["replans"] = replan_directions(oracle_log, found.get("n_action_steps", 16), keep_records=False)
             path.write_text(json.dumps(found, indent=1))
 
 
-def replan_summary(rollout_log: Path, ckpt: Path) -> dict:
-    """so101_sweep.replan_directions of an eval's rollouts at the checkpoint's replan interval, without the
-    per-replan records (the rollout log keeps them)."""
+def replan_summary(rollout_log: Path, ckpt: Path, n_action_steps: int | None = None) -> dict:
+    """so101_sweep.replan_directions of an eval's rollouts at the checkpoint's replan interval, or the eval's own
+    ``n_action_steps`` where it overrode it (its summary: the rollout log keeps the per-replan records)."""
     from lerobot_temporalflow.sim.so101_sweep import replan_directions
 
     if not rollout_log.is_file():
         return {}
-    n_action_steps = json.loads((ckpt / "config.json").read_text())["n_action_steps"]
-    summary = replan_directions(rollout_log, n_action_steps)
-    return {"replans": {k: v for k, v in summary.items() if k != "records"}}
+    n_action_steps = n_action_steps or json.loads((ckpt / "config.json").read_text())["n_action_steps"]
+    return {"replans": replan_directions(rollout_log, n_action_steps, keep_records=False)}
 
 
 def oracle_stage(root: Path, a) -> dict:
@@ -382,7 +442,8 @@ def primary_per_episode(per_frame_values, per_frame: dict) -> tuple[float, float
 # Row pairs the table compares frame by frame: the flow term's effect (lambda against 0, the same initialisation per
 # seed, since lambda changes no parameter) and the flow-supervised queries against raw history.
 COMPARISONS = (("queries_l1", "pi05"), ("queries_l0", "pi05"), ("queries_l1", "queries_l0"),
-               ("queries_l10", "queries_l0"), ("queries_l1", "multi_frame"))
+               ("queries_l10", "queries_l0"), ("queries_l1", "multi_frame"), ("queries_l1_ema", "pi05_ema"),
+               ("queries_l1_ema", "queries_l1"))
 
 
 def paired_difference(results_a: list[dict], results_b: list[dict]) -> dict | None:
@@ -449,7 +510,7 @@ def table(root: Path, results: Path | None = None) -> str:
     oracle = [p for p in (root / "data" / ORACLE_RESULT,) if p.is_file()]
     if results is not None and Path(results).is_dir():  # kept results of other machines / sessions
         paths += sorted(p for p in Path(results).glob("*_seed*.json")  # after the local ones: the kept record wins
-                        if not p.name.endswith("_curve.json"))
+                        if not p.name.endswith(("_curve.json", "_settings.json")))
         oracle += [p for p in (Path(results) / ORACLE_RESULT,) if p.is_file()]
     found = {}  # (row, seed) -> (result, the file it came from)
     for p in paths:
@@ -520,6 +581,7 @@ def table(root: Path, results: Path | None = None) -> str:
             f"{interval([primary_split(r['heldout'])['sampled_error'] for r in rs])} | {diag('removed')} | "
             f"{diag('swapped')} | {diag('other_episode')} | {epe_s} | {right} | {k}/{n} [{lo:.2f}, {hi:.2f}] | "
             f"{np.mean([r['seconds']['train_s'] for r in rs]) / 60:.1f} |")
+    lines += precision_table(done, json.loads(oracle[-1].read_text()) if oracle else None)
     compared = comparison_table(done)
     if compared:
         lines += ["", "Paired by seed and frame (the same noise and time per frame in every row):", "", compared]
@@ -527,14 +589,60 @@ def table(root: Path, results: Path | None = None) -> str:
     if curves:
         loaded = {p.name[: -len("_curve.json")]: json.loads(p.read_text()) for p in curves}
         steps = sorted({c["step"] for curve in loaded.values() for c in curve})
-        lines += ["", "Closed loop against the training budget (success, and replans the right way, per checkpoint):",
+        lines += ["", "Closed loop against the training budget (success, replans the right way and the chunks' roughness "
+                  "per checkpoint):",
                   "", "| row-seed | " + " | ".join(str(s) for s in steps) + " |", "|---|" + "---|" * len(steps)]
         for name, curve in loaded.items():
             at = {c["step"]: c for c in curve}
             lines.append(f"| {name} | " + " | ".join(
-                f"{at[s]['successes']}/{at[s]['n']} ({at[s]['replans']['right_way']}/{at[s]['replans']['replans']})"
-                if s in at else "–" for s in steps) + " |")
+                f"{at[s]['successes']}/{at[s]['n']} ({at[s]['replans']['right_way']}/{at[s]['replans']['replans']}"
+                + (f", {at[s]['replans']['roughness_rad']:.2f} rad" if "roughness_rad" in at[s]['replans'] else "")
+                + ")" if s in at else "–" for s in steps) + " |")
+    settings = sorted(Path(results).glob("*_seed*_settings.json")) if results is not None and Path(results).is_dir() \
+        else []
+    if settings:
+        trained = {(d["row"], d["seed"]): d["eval"] for d in done}
+        lines += ["", "The final checkpoints under eval-time settings (`--eval-settings`: no retraining; the trained "
+                      "setting is 10 denoising steps, a replan every 16 steps):", "",
+                  "| row-seed | setting | success | replans the right way | RMSE at an end (rad) | roughness (rad) |",
+                  "|---|---|---|---|---|---|"]
+        for p in settings:
+            name = p.name[: -len("_settings.json")]
+            row, seed = name.rsplit("_seed", 1)
+            runs = {"as trained": trained.get((row, int(seed))), **json.loads(p.read_text())}
+            for setting, r in runs.items():
+                if r is None or "roughness_rad" not in r.get("replans", {}):
+                    continue
+                rp = r["replans"]
+                lines.append(f"| {name} | {setting} | {r['successes']}/{r['n']} | {rp['right_way']}/{rp['replans']} | "
+                             f"{rp['at_end_rmse_rad']:.3f} | {rp['roughness_rad']:.3f} |")
     return "\n".join(lines)
+
+
+def precision_table(done: list[dict], oracle: dict | None) -> list[str]:
+    """How precisely the eval rollouts' chunks are executed, apart from their direction (so101_sweep.replan_directions
+    read over every replan): one line per row, averaged over its seeds, and the single-frame oracle's."""
+    from lerobot_temporalflow.sim.so101_sweep import END_TOLERANCE, demo_roughness
+
+    rows = [(row, [r["eval"]["replans"] for r in done if r["row"] == row
+                   and "roughness_rad" in r["eval"].get("replans", {})]) for row in ROWS]
+    rows = [(row, reps) for row, reps in rows if reps]
+    if oracle is not None and "roughness_rad" in oracle["replans"]:
+        rows.append(("single-frame oracle", [oracle["replans"]]))
+    if not rows:
+        return []
+    lines = ["", f"Closed-loop precision (radians of pan over the eval rollouts' chunks, mean over seeds; an end counts "
+                 f"within {END_TOLERANCE}): the chunk's RMS distance to the demonstration at the replans that start at "
+                 f"an end (one way only: one frame is enough) and away from the ends (to the right-way "
+                 f"continuation), and the RMS second difference inside each chunk (the demonstration's own: "
+                 f"{demo_roughness():.3f}).", "",
+             "| row | replans at an end | RMSE at an end | RMSE away from the ends | roughness |", "|---|---|---|---|---|"]
+    for row, reps in rows:
+        lines.append(f"| {row} | {sum(p['at_end_replans'] for p in reps)} | "
+                     f"{np.mean([p['at_end_rmse_rad'] for p in reps]):.3f} | "
+                     f"{np.mean([p['chunk_rmse_rad'] for p in reps]):.3f} | "
+                     f"{np.mean([p['roughness_rad'] for p in reps]):.3f} |")
+    return lines
 
 
 # ------------------------------------------------------------------------------------------------ picture
@@ -668,6 +776,9 @@ def main(argv=None):
                    help="re-read the kept rollout logs of finished row-seeds (and the oracle's) at the replans, and stop")
     p.add_argument("--curve", action="store_true",
                    help="closed-loop success of every saved checkpoint of the trained --rows / seeds, and stop")
+    p.add_argument("--eval-settings", action="store_true",
+                   help="evaluate the final checkpoint of the trained --rows / seeds under every EVAL_SETTINGS entry "
+                        "(eval-time --policy.* overrides), and stop")
     p.add_argument("--train-only", action="store_true",
                    help="train (or resume) every row-seed and stop; a later run without it measures them")
     p.add_argument("--picture", type=Path, default=None,
@@ -685,6 +796,9 @@ def main(argv=None):
     if a.curve:
         seeds = a.only_seeds if a.only_seeds is not None else range(a.seeds)
         return [success_curve(root, row, seed, a) for row in a.rows for seed in seeds]
+    if a.eval_settings:
+        seeds = a.only_seeds if a.only_seeds is not None else range(a.seeds)
+        return [eval_settings(root, row, seed, a) for row in a.rows for seed in seeds]
     if not a.train_only:
         prepare_data(root, a)
     elif not (root / "data" / "train" / "temporal_flow").is_dir():

@@ -437,8 +437,9 @@ def bayes_velocity(x: np.ndarray, t: float, members: np.ndarray, valid: np.ndarr
 
 
 def flow_matching_loss(u: np.ndarray, v: np.ndarray, valid: np.ndarray) -> float:
-    """pi0.5's per-frame loss: the mean of (u - v)^2 over the frame's valid steps and every action dimension."""
-    return float(((u - v) ** 2 * valid[:, None]).sum() / max(valid.sum() * u.shape[-1], 1))
+    """pi0.5's per-frame loss: the mean of (u - v)^2 over the frame's valid steps and every action dimension.
+    u, v (chunk, A), valid (chunk,)."""
+    return float(_chunk_error(u[None], v[None], valid[None])[0])
 
 
 def flow_matching_bound(targets: np.ndarray, noise: np.ndarray, time: np.ndarray, valid: np.ndarray,
@@ -514,7 +515,8 @@ def load_frames(root, chunk_size: int = 16) -> dict:
 
 
 def _chunk_error(pred: np.ndarray, target: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """(N,) squared error per valid element; pred/target (N, chunk, A), valid (N, chunk)."""
+    """(N,) squared error per valid element (pi0.5's loss reduction: padded steps, past the episode's end, left
+    out); pred/target (N, chunk, A), valid (N, chunk) with at least one valid step per frame."""
     w = np.broadcast_to(valid[..., None], target.shape).astype(np.float64)
     return ((pred - target) ** 2 * w).reshape(len(target), -1).sum(1) / w.reshape(len(target), -1).sum(1)
 
@@ -586,10 +588,18 @@ def demo_continuation(here: float, direction: int, n: int, stroke_frames: int = 
     return np.asarray(path), to_end
 
 
-def replan_directions(rollout_log, n_action_steps: int, stroke_frames: int = STROKE_FRAMES) -> dict:
+def demo_roughness(stroke_frames: int = STROKE_FRAMES) -> float:
+    """RMS second difference (radians) of the demonstration's own commanded pans: what a chunk that follows it has
+    in replan_directions' ``roughness_rad`` (the cosine profile's curvature, the turns included)."""
+    pan = scripted_joints(np.zeros(len(JOINT_NAMES) - 1), stroke_frames=stroke_frames)[:, 0]
+    return float(np.sqrt(np.mean(np.diff(pan, 2) ** 2)))
+
+
+def replan_directions(rollout_log, n_action_steps: int, stroke_frames: int = STROKE_FRAMES,
+                      keep_records: bool = True) -> dict:
     """What the policy did at each replan of the rollouts in ``rollout_log`` (SO101SweepEnv's JSON lines): a chunk
     starts every ``n_action_steps`` steps (LeRobot's action queue). Per replan away from an end (where the frame
-    alone tells the way):
+    alone does not tell the way):
 
     - ``right_way``: the executed chunk of commanded pans is nearer (squared distance) to the demonstration's
       continuation toward the end the task needs next than to the continuation the other way (demo_continuation);
@@ -598,20 +608,26 @@ def replan_directions(rollout_log, n_action_steps: int, stroke_frames: int = STR
     - where the demonstration turns inside the chunk: ``turn_offset``, the chunk step after its extreme pan toward
       the needed end minus the demonstration's (negative: turns early), and ``reached``, whether the chunk came
       within END_TOLERANCE of that end (what success counts).
-    Returns the per-replan records and their summary."""
-    records = []
+
+    Apart from them, the two measures of precision that need no history: ``at_end_rmse_rad``, the same error at the
+    replans that start at an end (one way only: any single-frame policy can be exact there), and ``roughness_rad``,
+    the RMS second difference of the commanded pans inside every chunk (demo_roughness for the demonstration).
+    Returns the summary, with the per-replan ``records`` unless ``keep_records`` is false."""
+    records, at_end, curvature = [], [], []
     for episode, line in enumerate(Path(rollout_log).read_text().splitlines()):
         ep = json.loads(line)
         pan, target, next_end = (np.asarray(ep[k], float) for k in ("pan", "target_pan", "next_end"))
         for start in range(0, len(pan), n_action_steps):
             chunk = target[start: start + n_action_steps]
+            curvature += (np.diff(chunk, 2) ** 2).tolist()  # (len(chunk) - 2,): none for a chunk of < 3 steps
             here, goal = pan[start], next_end[start]
-            if abs(here - goal) <= END_TOLERANCE or abs(here + goal) <= END_TOLERANCE:
-                continue  # at an end: one way only, no history needed
             need = int(np.sign(goal - here))
             right, to_end = demo_continuation(here, need, len(chunk), stroke_frames)
-            wrong, _ = demo_continuation(here, -need, len(chunk), stroke_frames)
             error = float(np.mean((chunk - right) ** 2))
+            if abs(here - goal) <= END_TOLERANCE or abs(here + goal) <= END_TOLERANCE:
+                at_end.append(error)  # at an end: one way only, no history needed
+                continue
+            wrong, _ = demo_continuation(here, -need, len(chunk), stroke_frames)
             rec = {"episode": episode, "step": start, "pan": float(here), "error": error,
                    "right_way": bool(error < np.mean((chunk - wrong) ** 2))}
             if to_end < len(chunk):
@@ -620,10 +636,18 @@ def replan_directions(rollout_log, n_action_steps: int, stroke_frames: int = STR
             records.append(rec)
     right = [r["right_way"] for r in records]
     offsets = [r["turn_offset"] for r in records if "turn_offset" in r]
-    return {"replans": len(records), "right_way": int(sum(right)),
-            "chunk_rmse_rad": float(np.sqrt(np.mean([r["error"] for r in records]))) if records else float("nan"),
-            "turn_offset_mean": float(np.mean(offsets)) if offsets else float("nan"), "turns": len(offsets),
-            "reached": int(sum(r["reached"] for r in records if "reached" in r)), "records": records}
+
+    def rms(values):
+        return float(np.sqrt(np.mean(values))) if values else float("nan")
+
+    summary = {"replans": len(records), "right_way": int(sum(right)),
+               "chunk_rmse_rad": rms([r["error"] for r in records]),
+               "turn_offset_mean": float(np.mean(offsets)) if offsets else float("nan"), "turns": len(offsets),
+               "reached": int(sum(r["reached"] for r in records if "reached" in r)),
+               "at_end_replans": len(at_end), "at_end_rmse_rad": rms(at_end), "roughness_rad": rms(curvature)}
+    if keep_records:
+        summary["records"] = records
+    return summary
 
 
 def single_frame_oracle_success(n_episodes: int, n_action_steps: int = 16, seed: int = 100_000,
@@ -696,8 +720,8 @@ def single_frame_oracle_success(n_episodes: int, n_action_steps: int = 16, seed:
                 for vec in tasks.values():
                     vec.close()
         succ = [bool(x) for task in info["per_task"] for x in task["metrics"]["successes"]]
-        replans = replan_directions(log, n_action_steps)
-    return {"successes": sum(succ), "n": len(succ), "replans": {k: v for k, v in replans.items() if k != "records"}}
+        replans = replan_directions(log, n_action_steps, keep_records=False)
+    return {"successes": sum(succ), "n": len(succ), "replans": replans, "n_action_steps": n_action_steps}
 
 
 # ----------------------------------------------------------------------------------------------- CLI

@@ -369,7 +369,14 @@ def test_replan_directions_reads_the_way_and_the_turn_of_each_chunk(tmp_path):
     rng = np.random.default_rng(0)
     noisy = dict(good, target_pan=(pan[1:] + 0.05 * rng.normal(size=len(pan) - 1)).tolist())
     log.write_text(json.dumps(noisy) + "\n")
-    assert so101_sweep.replan_directions(log, 16)["right_way"] == len(first)
+    noisy_res = so101_sweep.replan_directions(log, 16, keep_records=False)
+    assert noisy_res["right_way"] == len(first) and "records" not in noisy_res
+    # precision without history: at the ends the demonstration is matched exactly; white noise of 0.05 rad on every
+    # step shows as its second difference's RMS, sqrt(6) * 0.05, over the profile's own small curvature
+    assert res["at_end_replans"] > 0 and res["at_end_rmse_rad"] < 1e-10
+    assert 0 < res["roughness_rad"] <= so101_sweep.demo_roughness() * 1.5 < 0.03
+    assert 0.8 * np.sqrt(6) * 0.05 < noisy_res["roughness_rad"] < 1.2 * np.sqrt(6) * 0.05 + 0.03
+    assert 0.03 < noisy_res["at_end_rmse_rad"] < 0.08
 
 
 def test_single_frame_oracle_runs_through_lerobots_eval_loop(tmp_path):
@@ -451,6 +458,21 @@ def test_table_prints_the_paired_comparison_and_refuses_to_mix_budgets(tmp_path)
     (kept / "queries_l1_seed0_curve.json").write_text(json.dumps(curve))
     text = exp.table(tmp_path / "out", kept)
     assert "| row-seed | 500 | 1000 |" in text and "| queries_l1_seed0 | 0/10 (40/70) | 3/10 (61/70) |" in text
+    # precision apart from the direction: per row over its seeds, and the eval-time settings next to the trained one
+    precise = {"right_way": 50, "replans": 70, "turns": 9, "at_end_replans": 10, "at_end_rmse_rad": 0.25,
+               "chunk_rmse_rad": 0.5, "roughness_rad": 0.3}
+    for seed, rough in ((0, 0.3), (1, 0.5)):
+        d = json.loads((kept / f"queries_l1_seed{seed}.json").read_text())
+        d["eval"]["replans"] = dict(precise, roughness_rad=rough)
+        (kept / f"queries_l1_seed{seed}.json").write_text(json.dumps(d))
+    settings = {"denoise_50": {"overrides": {"num_inference_steps": 50}, "successes": 1, "n": 10,
+                               "replans": dict(precise, roughness_rad=0.2, at_end_rmse_rad=0.1)}}
+    (kept / "queries_l1_seed0_settings.json").write_text(json.dumps(settings))
+    text = exp.table(tmp_path / "out", kept)
+    assert "| queries_l1 | 20 | 0.250 | 0.500 | 0.400 |" in text  # two seeds: 10 + 10 replans, roughness averaged
+    assert "| queries_l1_seed0 | as trained | 0/10 | 50/70 | 0.250 | 0.300 |" in text
+    assert "| queries_l1_seed0 | denoise_50 | 1/10 | 50/70 | 0.100 | 0.200 |" in text
+    assert "| queries_l1 | 2 |" in text  # the settings file is not read as a third seed
     local = tmp_path / "out" / "runs" / "pi05" / "seed0"
     local.mkdir(parents=True)
     (local / "done.json").write_text(json.dumps(_kept("pi05", 0, base.tolist(), steps=6000)))
