@@ -723,13 +723,18 @@ def picture(root: Path, out_png: Path, rows=("pi05", "queries_l1"), seed: int = 
 
 # ------------------------------------------------------------------------------------------------ main
 def prepare_data(root: Path, a) -> None:
-    from lerobot_temporalflow.sim.so101_sweep import label_sweep_dataset, record_sweep_dataset, single_frame_bound
+    from lerobot_temporalflow.sim.so101_sweep import (check_recording, label_sweep_dataset, record_sweep_dataset,
+                                                      single_frame_bound)
 
     for name, n, seed in (("train", a.episodes, a.data_seed), ("heldout", a.heldout_episodes, a.data_seed + 1)):
         ds = root / "data" / name
         if not (ds / "temporal_flow").is_dir():
             print(record_sweep_dataset(ds, n, seed, overwrite=True, progress=not a.quiet), flush=True)
             print(label_sweep_dataset(ds, num_workers=1, progress=not a.quiet), flush=True)
+        try:  # the episodes asked for, not whatever an earlier run of another --episodes left there
+            check_recording(ds, n, seed)
+        except (ValueError, FileNotFoundError) as err:
+            raise SystemExit(f"--out {root}: {err}") from None
     proof = root / "data" / "single_frame_bound.json"
     if not proof.is_file():
         proof.write_text(json.dumps(single_frame_bound(root / "data" / "heldout", root / "data" / "train"), indent=1))

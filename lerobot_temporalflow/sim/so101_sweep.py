@@ -337,7 +337,7 @@ def record_sweep_dataset(root, num_episodes: int, seed: int = 0, *, image_size: 
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
     root = Path(root).expanduser().resolve()
-    seeds = [int(s) for s in np.random.default_rng(seed).integers(0, 2**31 - 1, size=num_episodes)]
+    seeds = episode_seeds(num_episodes, seed)
     t0 = time.perf_counter()
     frames_total = ambiguous = 0
     with atomic_directory(root, overwrite) as tmp:
@@ -371,6 +371,25 @@ def record_sweep_dataset(root, num_episodes: int, seed: int = 0, *, image_size: 
         (tmp / RECORDING_META).write_text(json.dumps(meta, indent=1))
         (tmp / "meta" / "so101_front.yaml").write_text(embodiment_yaml_text(calib))
     return report
+
+
+def episode_seeds(num_episodes: int, seed: int) -> list[int]:
+    """The reset seed of each episode record_sweep_dataset(num_episodes, seed) records: the first n draws of
+    ``np.random.default_rng(seed)``, so a recording of n episodes is the first n episodes of a longer one."""
+    return [int(s) for s in np.random.default_rng(seed).integers(0, 2**31 - 1, size=num_episodes)]
+
+
+def check_recording(root, num_episodes: int, seed: int) -> None:
+    """Refuse a recording at ``root`` that is not record_sweep_dataset(num_episodes, seed) (an experiment asked for
+    other episodes than the ones on disk), naming both."""
+    meta_path = Path(root) / RECORDING_META
+    if not meta_path.is_file():
+        raise FileNotFoundError(f"{meta_path}: not a sweep recording (no {RECORDING_META})")
+    found = json.loads(meta_path.read_text())["report"]["episode_seeds"]
+    if found != episode_seeds(num_episodes, seed):
+        raise ValueError(f"{meta_path}: the recording holds {len(found)} episodes (first reset seeds {found[:2]}), "
+                         f"expected {num_episodes} episodes of data seed {seed} (first reset seeds "
+                         f"{episode_seeds(num_episodes, seed)[:2]}); record it again elsewhere or ask for what it holds")
 
 
 def label_sweep_dataset(root, **kwargs):

@@ -122,6 +122,17 @@ def test_recording_has_twin_frames_with_different_actions_and_flags_them(recordi
     assert (recording / "temporal_flow").is_dir() and (recording / "meta" / "so101_front.yaml").is_file()
 
 
+def test_a_recording_is_checked_against_the_episodes_asked_for(recording):
+    """n episodes of a data seed are the first n of any longer recording of it (the few-demonstration subsets nest);
+    a recording of other episodes is refused, naming the file and both sides."""
+    assert so101_sweep.episode_seeds(10, 4)[:3] == so101_sweep.episode_seeds(3, 4)
+    so101_sweep.check_recording(recording, 1, 4)
+    for n, seed in ((2, 4), (1, 5)):
+        with pytest.raises(ValueError, match=r"so101_sweep_recording.json: the recording holds 1 episodes .* expected "
+                                             rf"{n} episodes of data seed {seed}"):
+            so101_sweep.check_recording(recording, n, seed)
+
+
 def test_bound_is_what_the_best_single_frame_policy_reaches_and_the_phase_reaches_zero(recording):
     res = subprocess.run([sys.executable, "-m", "lerobot_temporalflow.sim.so101_sweep", "bound", f"--root={recording}",
                           f"--train-root={recording}"], env=_env(), capture_output=True, text=True, timeout=300, cwd="/")
