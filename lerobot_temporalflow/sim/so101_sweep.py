@@ -504,10 +504,39 @@ def sampler_error(targets: np.ndarray, noise: np.ndarray, valid: np.ndarray, gro
     return out
 
 
-def load_frames(root, chunk_size: int = 16) -> dict:
-    """A recording read back from the dataset: ``keys`` (observation_key per frame), ``flags`` (labels.ambiguous),
-    ``scored`` (labels.scored: after the pre-roll), ``episode``, ``chunks`` (N, chunk, A) and ``valid`` (N, chunk) as LeRobot builds action chunks (the episode's last
-    action repeated past its end, marked invalid), ``states`` (N, S), ``pose_index`` and ``direction`` (N,)."""
+OBSERVATION_KEYS = "meta/so101_sweep_observation_keys.json"  # observation_keys' cache, next to the recording
+
+
+def observation_keys(root, ds=None) -> list[bytes]:
+    """observation_key of every frame of the recording at ``root`` as LeRobot decodes it (``ds``: that
+    LeRobotDataset, if open). Decoding every video frame is most of the cost of reading a recording back, so the keys
+    are kept in OBSERVATION_KEYS (written whole, by rename) and reused while the video backend and the frame count
+    match; a recording written again replaces its whole folder (record_sweep_dataset), cache included."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_temporalflow.video_backend import choose_video_backend
+
+    root = Path(root).resolve()
+    backend = choose_video_backend()
+    cache = root / OBSERVATION_KEYS
+    ds = ds or LeRobotDataset(f"local/{root.name}", root=root, video_backend=backend, return_uint8=True)
+    if cache.is_file():
+        found = json.loads(cache.read_text())
+        if found.get("video_backend") == backend and len(found.get("keys", ())) == len(ds):
+            return [bytes.fromhex(k) for k in found["keys"]]
+    states = np.asarray(ds.hf_dataset.with_format("numpy")["observation.state"])
+    keys = [observation_key(np.asarray(ds[i][CAMERA_KEY]), states[i]) for i in range(len(ds))]
+    tmp = cache.with_name(cache.name + ".tmp")
+    tmp.write_text(json.dumps({"video_backend": backend, "keys": [k.hex() for k in keys]}))
+    os.replace(tmp, cache)
+    return keys
+
+
+def load_frames(root, chunk_size: int = 16, with_keys: bool = True) -> dict:
+    """A recording read back from the dataset: ``keys`` (observation_key per frame; left out unless ``with_keys``),
+    ``flags`` (labels.ambiguous), ``scored`` (labels.scored: after the pre-roll), ``episode``, ``chunks``
+    (N, chunk, A) and ``valid`` (N, chunk) as LeRobot builds action chunks (the episode's last action repeated past
+    its end, marked invalid), ``states`` (N, S), ``pose_index`` and ``direction`` (N,)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_temporalflow.video_backend import choose_video_backend
@@ -520,8 +549,7 @@ def load_frames(root, chunk_size: int = 16) -> dict:
     states = np.asarray(hf["observation.state"])
     idx = np.arange(len(actions))[:, None] + np.arange(chunk_size)[None]  # (N, chunk)
     ends = np.array([np.flatnonzero(episode == e).max() for e in episode])  # last frame of each frame's episode
-    return {
-        "keys": [observation_key(np.asarray(ds[i][CAMERA_KEY]), states[i]) for i in range(len(ds))],
+    frames = {
         "flags": np.asarray(hf["labels.ambiguous"]).reshape(-1).astype(bool),
         "scored": np.asarray(hf["labels.scored"]).reshape(-1).astype(bool),
         "episode": episode,
@@ -531,6 +559,9 @@ def load_frames(root, chunk_size: int = 16) -> dict:
         "pose_index": np.asarray(hf["labels.pose_index"]).reshape(-1),
         "direction": np.asarray(hf["labels.direction"]).reshape(-1),
     }
+    if with_keys:
+        frames["keys"] = observation_keys(root, ds)
+    return frames
 
 
 def _chunk_error(pred: np.ndarray, target: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -583,7 +614,7 @@ def single_frame_bound(root, train_root=None, normalize=None, chunk_size: int = 
            "flagged_in_groups": int(np.isfinite(err[flags]).sum()),
            "bound": float(np.nanmean(err[flags])) if flags.any() else float("nan")}
     if train_root is not None:
-        train = load_frames(train_root, chunk_size)
+        train = load_frames(train_root, chunk_size, with_keys=False)  # the phase policies read no image
         for name, with_direction in (("pose_only", False), ("true_phase", True)):
             e = phase_policy_error(train, test, norm, with_direction)
             out[f"phase_policy_{name}"] = float(e[flags].mean())

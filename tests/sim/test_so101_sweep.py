@@ -122,6 +122,20 @@ def test_recording_has_twin_frames_with_different_actions_and_flags_them(recordi
     assert (recording / "temporal_flow").is_dir() and (recording / "meta" / "so101_front.yaml").is_file()
 
 
+def test_observation_keys_are_kept_with_the_recording_and_recomputed_when_stale(recording):
+    """Reading a recording back decodes every frame once: the keys are kept next to it, reused while they fit (the
+    same keys, the same twin groups) and computed again when they do not (another frame count, another backend)."""
+    cache = recording / so101_sweep.OBSERVATION_KEYS
+    cache.unlink(missing_ok=True)
+    fresh = so101_sweep.load_frames(recording)["keys"]
+    assert cache.is_file() and so101_sweep.load_frames(recording)["keys"] == fresh
+    stale = json.loads(cache.read_text())
+    for broken in (dict(stale, keys=stale["keys"][:-1]), dict(stale, video_backend="another")):
+        cache.write_text(json.dumps(dict(broken, keys=[k[::-1] for k in broken["keys"]])))
+        assert so101_sweep.observation_keys(recording) == fresh
+    assert "keys" not in so101_sweep.load_frames(recording, with_keys=False)
+
+
 def test_a_recording_is_checked_against_the_episodes_asked_for(recording):
     """n episodes of a data seed are the first n of any longer recording of it (the few-demonstration subsets nest);
     a recording of other episodes is refused, naming the file and both sides."""
