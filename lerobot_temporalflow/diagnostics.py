@@ -175,18 +175,10 @@ def matched_noise_time(model, indices: list[int], seed: int, shape: tuple[int, i
 def evaluate_batch(policy, batch: dict, noise: Tensor, time: Tensor) -> tuple[Tensor, dict, object]:
     """Per-sample action flow-matching loss (B,) of a preprocessed batch at the given noise and time (the action
     term of TemporalFlowPolicy.forward, without training-time RTC's random prefix), the predicted flow {rho: (B, N,
-    2)} and the History the model saw."""
-    from lerobot.policies.pi05.modeling_pi05 import _reduce_training_rtc_loss
-    from lerobot.utils.constants import ACTION
-
-    images, img_masks, tokens, masks, history = policy._model_inputs(batch)
-    actions = policy.prepare_action(batch)
-    action_losses, flow_preds = policy.model.forward(images, img_masks, tokens, masks, actions, noise, time, history,
-                                                     prefix_mask=None, decode_flow=True)
-    action_losses = action_losses[:, :, : policy.config.output_features[ACTION].shape[0]]
-    is_pad = batch.get("action_is_pad")
-    loss_mask = None if is_pad is None else torch.as_tensor(is_pad, dtype=torch.bool, device=action_losses.device)
-    return _reduce_training_rtc_loss(action_losses, loss_mask, reduction="none"), flow_preds, history
+    2)} and the History the model saw. TemporalFlowPolicy.losses computes them: the flow is decoded whatever the
+    checkpoint's lambda and never scored here (the EPE below needs no Huber term, and a dataset may have no labels)."""
+    terms = policy.losses(batch, noise, time, sample_rtc_prefix=False, flow_loss=False, decode_flow=True)
+    return terms.action_per_sample, terms.predicted_flow, terms.history
 
 
 def load(checkpoint, dataset_root, device: str = "cpu"):

@@ -6,6 +6,7 @@ Subclasses LeRobot's PI05Policy; the model itself is ``temporal_model.TemporalFl
 import contextvars
 import logging
 import zlib
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +40,68 @@ def to_siglip_input(img: Tensor, resolution: tuple[int, int]) -> Tensor:
     history pixels and label patches line up by construction."""
     plane = transform_image(img.to(torch.float32), ImageTransform(size=resolution[0]))
     return plane * 2.0 - 1.0
+
+
+@dataclass(frozen=True)
+class FlowLoss:
+    """L_flow^rho of one query (eq. temploss), per sample, from temporal.masked_flow_loss."""
+
+    loss: Tensor  # (B,) masked Huber loss over the valid patches; exactly 0 for a sample without one
+    valid_patches: Tensor  # (B,) float: patches the label marks valid and whose source frame t-rho is real
+    patches: int  # label patches in the batch, valid or not (B * 256): the valid fraction's denominator
+
+
+@dataclass(frozen=True)
+class TrainingLosses:
+    """What ``TemporalFlowPolicy.losses`` returns: every term of the objective as a tensor, none read back.
+
+    action: () the action flow-matching loss as PI05Policy.forward's reduction="mean" reduces it (the global mean
+    over the valid steps and dims); action_per_sample (B,): its reduction="none" (each sample's mean over its valid
+    steps); action_per_dim (A,): the mean over the valid steps of each action dim (PI05Policy.forward's
+    loss_per_dim); flow {rho: FlowLoss}: per query offset, in config.query_offsets order, empty without a flow term;
+    predicted_flow {rho: (B, 256, 2)}: the decoded flow (empty unless decoded); history: the History the model saw
+    (None without a history pathway)."""
+
+    action: Tensor
+    action_per_sample: Tensor
+    action_per_dim: Tensor
+    flow: dict[int, FlowLoss]
+    predicted_flow: dict[int, Tensor]
+    history: History | None
+
+    @property
+    def temporal_per_sample(self) -> Tensor | None:
+        """L_temp per sample (B,): the mean over the queries (eq. temploss); None without a flow term."""
+        if not self.flow:
+            return None
+        return torch.stack([term.loss for term in self.flow.values()]).mean(0)  # (Q, B) -> (B,)
+
+
+def _read_back(values: dict) -> dict:
+    """Every logged tensor in one device-to-host copy: a () tensor becomes a float, a (n,) one a list of floats.
+
+    One transfer where reading each value (.item(), .cpu()) would wait on the device once per value. The values are
+    floating point (losses and patch counts); torch.cat promotes mixed precisions to the widest, which holds every
+    narrower value exactly, so the floats are those that .item() or .cpu().numpy().tolist() would give."""
+    flat = torch.cat([v.detach().reshape(-1) for v in values.values()]).tolist()
+    out, start = {}, 0
+    for key, v in values.items():
+        out[key] = flat[start] if v.dim() == 0 else flat[start : start + v.numel()]
+        start += v.numel()
+    return out
+
+
+def _grad_shares(norms: dict[str, float]) -> dict[str, float]:
+    """TemporalFlowPolicy.grad_share's report from its gradient norms on the host: per site, the two norms and
+    grad_share_temp_<site> = |g_temp| / (|g_temp| + |g_action|), 0 when neither term sends gradient there."""
+    info = {}
+    for key in norms:
+        if key.startswith("grad_norm_action_"):
+            site = key[len("grad_norm_action_"):]
+            g_act, g_temp = norms[key], norms[f"grad_norm_temp_{site}"]
+            info[f"grad_norm_action_{site}"], info[f"grad_norm_temp_{site}"] = g_act, g_temp
+            info[f"grad_share_temp_{site}"] = g_temp / (g_temp + g_act) if g_temp + g_act > 0 else 0.0
+    return info
 
 
 class TemporalFlowPolicy(PI05Policy):
@@ -187,8 +250,25 @@ class TemporalFlowPolicy(PI05Policy):
         return images, img_masks, tokens, masks, history
 
     # Training ------------------------------------------------------------------------------------------------
-    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
-        """L = L_action + lambda * L_temp (eq. objective); reports each term and the valid-patch fraction."""
+    def losses(self, batch: dict[str, Tensor], noise: Tensor | None = None, time: Tensor | None = None, *,
+               sample_rtc_prefix: bool = True, flow_loss: bool | None = None,
+               decode_flow: bool | None = None) -> TrainingLosses:
+        """The terms of L = L_action + lambda * L_temp (eq. objective) for a preprocessed batch, as tensors on the
+        model's device. Nothing is read back to the host (but the frame index, once, when the labels come from a
+        sidecar: SidecarLabels looks them up on the host), so a caller reduces, weights or logs them as it needs;
+        ``forward`` is the training caller.
+
+        noise (B, chunk, max_action_dim), time (B,): the flow-matching draw; None draws from pi05's own
+        distributions (PI05Pytorch.sample_noise / sample_time), as PI05Policy.forward does.
+        sample_rtc_prefix: sample training-time RTC's clean action prefix (config.rtc_training_max_delay) and leave
+        it out of the action loss, as PI05Policy.forward; False scores every step (an evaluation at a matched draw).
+        flow_loss: score each query's decoded flow against its labels; None: when the objective has a flow term
+        (config.trains_flow). decode_flow: run the flow decoders D_rho (``predicted_flow``); None: when flow_loss.
+        """
+        flow_loss = self.config.trains_flow if flow_loss is None else flow_loss
+        decode_flow = flow_loss if decode_flow is None else decode_flow
+        if flow_loss and not decode_flow:
+            raise ValueError("flow_loss=True scores the decoded flow: it needs decode_flow=True (or None)")
         images, img_masks, tokens, masks, history = self._model_inputs(batch)
         if self.config.uses_history and history is None:
             raise ValueError(
@@ -198,15 +278,20 @@ class TemporalFlowPolicy(PI05Policy):
         if self.config.uses_memory:
             self._check_memory_frames(batch)
         actions = self.prepare_action(batch)
-        noise = self.model.sample_noise(actions.shape, actions.device)
-        time = self.model.sample_time(actions.shape[0], actions.device)
+        if noise is None:
+            noise = self.model.sample_noise(actions.shape, actions.device)
+        if time is None:
+            time = self.model.sample_time(actions.shape[0], actions.device)
         # Training-time RTC's clean prefix and padded steps past the episode end leave the action loss, exactly as
         # PI05Policy.forward.
-        prefix_mask = _sample_training_rtc_prefix_mask(
-            actions.shape[0], actions.shape[1], self.config.rtc_training_max_delay, actions.device
-        )
+        prefix_mask = None
+        if sample_rtc_prefix:
+            prefix_mask = _sample_training_rtc_prefix_mask(
+                actions.shape[0], actions.shape[1], self.config.rtc_training_max_delay, actions.device
+            )
         action_losses, flow_preds = self.model.forward(
-            images, img_masks, tokens, masks, actions, noise, time, history, prefix_mask=prefix_mask
+            images, img_masks, tokens, masks, actions, noise, time, history, prefix_mask=prefix_mask,
+            decode_flow=decode_flow,
         )
         action_losses = action_losses[:, :, : self.config.output_features[ACTION].shape[0]]
         loss_mask = prefix_mask
@@ -217,39 +302,64 @@ class TemporalFlowPolicy(PI05Policy):
                     f"action_is_pad must have shape {tuple(action_losses.shape[:2])}, got {tuple(is_pad.shape)}"
                 )
             loss_mask = is_pad if loss_mask is None else loss_mask | is_pad
-        per_sample = _reduce_training_rtc_loss(action_losses, loss_mask, reduction="none")  # (B,)
         if loss_mask is None:
-            loss_per_dim = action_losses.mean(dim=(0, 1))
+            per_dim = action_losses.mean(dim=(0, 1))
         else:
             valid = (~loss_mask).unsqueeze(-1).expand_as(action_losses)
-            loss_per_dim = (action_losses * valid).sum(dim=(0, 1)) / valid.sum(dim=(0, 1)).clamp(min=1)
-        # "mean" is pi05's global mean over valid steps (not the mean of per-sample means when steps are masked).
-        loss = _reduce_training_rtc_loss(action_losses, loss_mask, reduction="mean")
-        action_term, temp_term = loss, None
-        info = {"loss_per_dim": loss_per_dim.detach().cpu().numpy().tolist(), "action_loss": loss.item()}
+            per_dim = (action_losses * valid).sum(dim=(0, 1)) / valid.sum(dim=(0, 1)).clamp(min=1)
 
-        if self.config.trains_flow:
-            flow_losses, valid, total = [], 0.0, 0
+        flow = {}
+        if flow_loss:
+            label_batch = batch
+            if self.label_lookup is not None and "index" in batch:
+                # The sidecar is indexed on the host (SidecarLabels): one copy of the frame index serves every query.
+                label_batch = {**batch, "index": torch.as_tensor(batch["index"]).detach().cpu()}
             for rho in self.config.query_offsets:
-                target, mask = self._flow_target(batch, rho, history)
+                target, mask = self._flow_target(label_batch, rho, history)
                 loss_rho, n_valid = masked_flow_loss(flow_preds[rho], target, mask, self.config.flow_huber_delta)
-                flow_losses.append(loss_rho)
-                info[f"flow_loss_{rho}"] = loss_rho.mean().item()
-                valid, total = valid + n_valid.sum().item(), total + mask.numel()
-            temp = torch.stack(flow_losses).mean(0)  # L_temp = mean over the queries (eq. temploss), (B,)
-            per_sample = per_sample + self.config.flow_loss_weight * temp
-            temp_term = self.config.flow_loss_weight * temp.mean()
-            loss = loss + temp_term
-            info["flow_loss"] = temp.mean().item()
-            info["flow_valid_fraction"] = valid / total
-        if self._grad_share_due():
-            info.update(self.grad_share(action_term, temp_term))
+                flow[rho] = FlowLoss(loss=loss_rho, valid_patches=n_valid, patches=mask.numel())
+        return TrainingLosses(
+            # "mean" is pi05's global mean over valid steps (not the mean of per-sample means when steps are masked)
+            action=_reduce_training_rtc_loss(action_losses, loss_mask, reduction="mean"),
+            action_per_sample=_reduce_training_rtc_loss(action_losses, loss_mask, reduction="none"),
+            action_per_dim=per_dim,
+            flow=flow,
+            predicted_flow=flow_preds,
+            history=history,
+        )
 
-        if reduction == "none":
-            info["loss"] = per_sample.mean().item()
-            return per_sample, info
-        info["loss"] = loss.item()
-        return loss, info
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        """L = L_action + lambda * L_temp (eq. objective); reports each term and the valid-patch fraction.
+
+        The terms come from ``losses``; the report reaches the host in one copy (``_read_back``), where
+        PI05Policy.forward reads loss_per_dim and loss separately."""
+        terms = self.losses(batch)
+        loss, per_sample = terms.action, terms.action_per_sample
+        action_term, temp_term = loss, None
+        logged = {"loss_per_dim": terms.action_per_dim, "action_loss": terms.action}
+        valid_counts = {}
+        if terms.flow:
+            for rho, term in terms.flow.items():
+                logged[f"flow_loss_{rho}"] = term.loss.mean()
+                valid_counts[rho] = term.valid_patches.sum()
+            temp = terms.temporal_per_sample  # L_temp = mean over the queries (eq. temploss), (B,)
+            per_sample = per_sample + self.config.flow_loss_weight * temp
+            temp_mean = temp.mean()
+            temp_term = self.config.flow_loss_weight * temp_mean
+            loss = loss + temp_term
+            logged["flow_loss"] = temp_mean
+        out = per_sample if reduction == "none" else loss
+        grad_norms = self._grad_norms(action_term, temp_term) if self._grad_share_due() else {}
+        host = _read_back({**logged, **{("valid", rho): n for rho, n in valid_counts.items()}, **grad_norms,
+                           "loss": per_sample.mean() if reduction == "none" else loss})
+        info = {key: host[key] for key in logged}
+        if terms.flow:
+            valid = sum(host["valid", rho] for rho in terms.flow)  # Python floats, summed in query order
+            info["flow_valid_fraction"] = valid / sum(term.patches for term in terms.flow.values())
+        if grad_norms:
+            info.update(_grad_shares({key: host[key] for key in grad_norms}))
+        info["loss"] = host["loss"]
+        return out, info
 
     def _grad_share_due(self) -> bool:
         """Every grad_share_freq-th training forward. lerobot-train runs one forward per step (without gradient
@@ -266,6 +376,12 @@ class TemporalFlowPolicy(PI05Policy):
         (is the flow term doing anything?). grad_share_temp_* = |g_temp| / (|g_temp| + |g_action|),
         exactly 0 when the objective has no flow term (lambda = 0 or no queries). The two autograd.grad calls keep
         the graph, so the training backward that follows is unchanged and .grad is never touched."""
+        norms = self._grad_norms(action_term, temp_term)
+        return _grad_shares(_read_back(norms)) if norms else {}
+
+    def _grad_norms(self, action_term: Tensor, temp_term: Tensor | None) -> dict[str, Tensor]:
+        """grad_share's gradient norms as () tensors, {grad_norm_action_<site>, grad_norm_temp_<site>} per site, so
+        that forward reads them back with the rest of its report; {} when no site trains."""
         sites = {}
         if self.model.temporal is not None and self.model.temporal.tokens.queries is not None:
             sites["queries"] = [self.model.temporal.tokens.queries]
@@ -275,22 +391,22 @@ class TemporalFlowPolicy(PI05Policy):
         params = [p for group in sites.values() for p in group]
         if not params:
             return {}
+        zero = params[0].new_zeros((), dtype=torch.float32)  # the norm of no gradient, as the fp32 norms below
 
-        def norms(term: Tensor | None) -> list[float]:
+        def norms(term: Tensor | None) -> list[Tensor]:
             if term is None or not term.requires_grad:
-                return [0.0] * len(sites)
+                return [zero] * len(sites)
             grads = iter(torch.autograd.grad(term, params, retain_graph=True, allow_unused=True))
             out = []
             for group in sites.values():
                 squares = [g.float().pow(2).sum() for g in (next(grads) for _ in group) if g is not None]
-                out.append(float(torch.stack(squares).sum().sqrt()) if squares else 0.0)
+                out.append(torch.stack(squares).sum().sqrt() if squares else zero)
             return out
 
-        info = {}
+        out = {}
         for name, g_act, g_temp in zip(sites, norms(action_term), norms(temp_term), strict=True):
-            info[f"grad_norm_action_{name}"], info[f"grad_norm_temp_{name}"] = g_act, g_temp
-            info[f"grad_share_temp_{name}"] = g_temp / (g_temp + g_act) if g_temp + g_act > 0 else 0.0
-        return info
+            out[f"grad_norm_action_{name}"], out[f"grad_norm_temp_{name}"] = g_act, g_temp
+        return out
 
     def _flow_target(self, batch, rho: int, history: History) -> tuple[Tensor, Tensor]:
         """Label (B, 256, 2) and mask (B, 256) for interval rho; a padded source frame masks everything."""

@@ -1,33 +1,11 @@
 """No value is read back from the device in a training pass or a denoising step (the layout is planned on the host,
 attention_layout.TokenLayout): on a GPU each read-back is a synchronisation per step."""
 
-import contextlib
-
 import pytest
 import torch
 
+from tests.policy.readback import no_read_back
 from tests.policy.tiny import make_policy_and_processors, training_batch
-
-READ_BACKS = ("tolist", "item", "__bool__", "__int__", "__float__", "__index__", "nonzero", "numpy", "cpu")
-
-
-@contextlib.contextmanager
-def no_read_back():
-    """Every Tensor method that hands a value to the host raises inside this context."""
-    saved = {name: getattr(torch.Tensor, name) for name in READ_BACKS}
-
-    def refuse(name):
-        def method(self, *args, **kwargs):
-            raise AssertionError(f"Tensor.{name} read a value back from the device")
-        return method
-
-    try:
-        for name in READ_BACKS:
-            setattr(torch.Tensor, name, refuse(name))
-        yield
-    finally:
-        for name, method in saved.items():
-            setattr(torch.Tensor, name, method)
 
 
 @pytest.mark.parametrize("mode", ["queries", "multi_frame"])
