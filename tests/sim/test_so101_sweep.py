@@ -196,6 +196,35 @@ def test_lerobot_make_env_builds_the_sweep_from_its_env_type():
     assert "episode_length=10: the sweep needs 100 steps" in str(err.value.__cause__)
 
 
+def test_eval_observations_are_the_recorded_training_frames_bit_for_bit(recording):
+    """What lerobot-eval hands a policy (the env's observation through LeRobot's preprocess_observation and the env
+    processors) is, frame for frame along the demonstration, what training reads from the recording (the dataset's
+    decoded image and state): the closed loop starts from the training distribution, no resize, colour or
+    compression step in between."""
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.envs.utils import preprocess_observation
+
+    from lerobot_temporalflow.video_backend import choose_video_backend
+
+    ds = LeRobotDataset(f"local/{recording.name}", root=recording, video_backend=choose_video_backend())
+    env_pre, _ = so101_sweep.SO101SweepEnvConfig().get_env_processors()
+    env = SO101SweepEnv()
+    try:
+        obs, _ = env.reset(seed=so101_sweep.episode_seeds(1, 4)[0])  # the recording's episode 0
+        joints = scripted_joints(env.posture)
+        for t in range(60):
+            if t in (0, 7, 25, 59):
+                seen = env_pre(preprocess_observation({"pixels": {so101_sweep.CAMERA: obs["pixels"][so101_sweep.CAMERA][None]},
+                                                       "agent_pos": obs["agent_pos"][None]}))
+                frame = ds[t]
+                assert torch.equal(seen[so101_sweep.CAMERA_KEY][0], frame[so101_sweep.CAMERA_KEY]), t
+                assert torch.equal(seen["observation.state"][0], frame["observation.state"]), t
+            obs, *_ = env.step(joints[t + 1])
+    finally:
+        env.close()
+
+
 @pytest.mark.slow
 def test_experiment_runs_every_stage_and_resumes_a_killed_training(tmp_path):
     out = tmp_path / "exp"
