@@ -13,7 +13,8 @@ Where each concept of the paper lives (one module each):
     history frames V15, V8 by rho        temporal/history_frames.py
     frame-identity, invalid, q8/q15      temporal/temporal_tokens.py (eq. prefix)
     the directed attention mask          temporal/attention_layout.py (eq. querymask, jointattn); evaluated
-                                         block by block in temporal/block_attention.py
+                                         by the kernels of temporal/attention_kernels.py (block by block in
+                                         temporal/block_attention.py, the default)
     FiLM flow decoders, masked Huber     temporal/flow_decoder.py (eqs. filmdecoder, flowloss)
     pi0.5 with the temporal pathway      temporal_model.py (prefix, positions, training pass, inference passes)
     L = L_action + lambda L_temp         modeling_temporalflow.py (TemporalFlowPolicy.forward, eq. objective)

@@ -14,7 +14,7 @@ from .temporal.attention_layout import HISTORY_MODES
 
 MODEL_SIZES = ("full", "small", "tiny")
 HISTORY_CACHES = ("async", "naive")
-ATTENTION_KERNELS = ("block_sparse", "dense")
+ATTENTION_KERNELS = ("block_sparse", "dense", "flex")  # temporal/attention_kernels.py KERNELS
 PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"  # pi05's (gated) tokenizer, PI05Config.text_tokenizer_name
 CHAR_TOKENIZER = "lerobot_temporalflow/char-tokenizer"  # built in code, needs no download (tokenization.py)
 
@@ -63,7 +63,8 @@ class TemporalFlowConfig(PI05Config):
 
     # Joint attention: block_sparse evaluates only the (row group, column group) blocks the layout allows
     # (temporal/block_attention.py; the same values as dense up to float summation order); dense is pi05's eager
-    # kernel over the full masked matrix.
+    # kernel over the full masked matrix; flex is torch's FlexAttention with the layout as a BlockMask
+    # (temporal/flex_kernel.py: compiled on CUDA; on CPU its eager operator, which materialises the full matrix).
     attention_kernel: str = "block_sparse"
 
     # Inference -------------------------------------------------------------------------------------------------

@@ -23,8 +23,9 @@ from torch import Tensor, nn
 from .backbone import sized_pi05
 from .temporal import FlowDecoder, TemporalTokens, TokenGroup, build_attention_mask, build_cross_mask
 from .temporal.attention_layout import TokenLayout, rule_matrix
-from .temporal.block_attention import KERNEL_NAME, BlockPlan, joint_attention, key_padding_mask, plan_blocks
-from .temporal.block_attention import install as install_block_attention
+from .temporal.attention_kernels import KERNEL_NAME, KERNELS, joint_attention
+from .temporal.attention_kernels import install as install_attention_kernels
+from .temporal.kernel_protocol import LayoutPlan, key_padding_mask
 from .temporal.history_frames import HistoryFrames
 
 
@@ -79,7 +80,7 @@ class TemporalFlowPytorch(PI05Pytorch):
         # pi05's own constructor at the configured size (backbone.sized_pi05), then the temporal pathway.
         with sized_pi05(config.model_size, config.paligemma_variant, config.action_expert_variant):
             super().__init__(config, rtc_processor=rtc_processor)
-        install_block_attention()  # registers the plan-aware kernel (eager without a plan)
+        install_attention_kernels()  # registers the plan-aware kernel (eager without a plan)
         if config.use_visual_memory:  # MEM (history_mode=mem): its space-time layers must exist in this tower
             depth = len(self.paligemma_with_expert.paligemma.model.vision_tower.encoder.layers)
             if config.memory_temporal_attention_every > depth:
@@ -221,13 +222,14 @@ class TemporalFlowPytorch(PI05Pytorch):
         layout, pad = self.sequence_groups(prefix_pad_masks, prefix_layout, suffix_len)
         return layout, pad, build_attention_mask(layout, pad, self.config.history_mode)
 
-    def attention_mask_4d(self, plan: BlockPlan | None, row_groups: TokenLayout, row_pads: Tensor,
+    def attention_mask_4d(self, plan: LayoutPlan | None, row_groups: TokenLayout, row_pads: Tensor,
                           col_groups: TokenLayout, col_pads: Tensor) -> Tensor:
         """The additive mask the VLM/expert attention receives for these rows over these columns.
 
-        With a plan its blocks apply the layout's group rules and only the key padding is left: (B, 1, 1, Tk)
-        (block_attention.key_padding_mask). Without one (``attention_kernel=dense``) the full layout mask
-        (B, 1, Tq, Tk), as pi05's ``prepare_attention_masks_4d`` builds it.
+        With a plan (block_sparse's blocks, flex's BlockMask) the plan applies the layout's group rules and only the
+        key padding is left: (B, 1, 1, Tk) (kernel_protocol.key_padding_mask). Without one
+        (``attention_kernel=dense``) the full layout mask (B, 1, Tq, Tk), as pi05's ``prepare_attention_masks_4d``
+        builds it.
         """
         # knowledge insulation (a PaliGemmaWithExpertModel switch, off in pi05) splits the rows: eager, full mask
         if plan is not None and not self.paligemma_with_expert.knowledge_insulation:
@@ -295,11 +297,10 @@ class TemporalFlowPytorch(PI05Pytorch):
             preds[rho] = self.temporal.decoders[f"flow_{rho}"](patches, query)
         return preds
 
-    def attention_plan(self, row_groups: TokenLayout, col_groups: TokenLayout, device) -> BlockPlan | None:
-        """The blocks of the layout the joint attention evaluates (temporal/block_attention.py); None: dense."""
-        if self.config.attention_kernel == "dense":
-            return None
-        return plan_blocks(row_groups, col_groups, self.config.history_mode, device)
+    def attention_plan(self, row_groups: TokenLayout, col_groups: TokenLayout, device) -> LayoutPlan | None:
+        """What the configured kernel evaluates these rows over these columns with (temporal/attention_kernels.py,
+        made once per layout pair); None: dense."""
+        return KERNELS[self.config.attention_kernel].plan(row_groups, col_groups, self.config.history_mode, device)
 
     def _backbone_dtype(self) -> torch.dtype:
         return self.paligemma_with_expert.paligemma.model.language_model.layers[0].self_attn.q_proj.weight.dtype

@@ -1,5 +1,5 @@
 """The paper's model pieces in plain torch: attention layout (and its block-sparse evaluation), temporal tokens,
-flow decoders. LeRobot is imported only where block_attention.install() routes pi05's attention kernel."""
+flow decoders. LeRobot is imported only where attention_kernels.install() routes pi05's attention kernel."""
 
 from .attention_layout import (
     GROUP_NAMES,

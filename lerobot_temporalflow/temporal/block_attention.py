@@ -20,9 +20,9 @@ layout mask, and the (Tq, Tk) matrix is never built (benchmarks/train_step.py ti
 are in docs/results.md, "Training step"). The only rows this changes are padded ones, which then read their
 block's real keys: still read by nobody.
 
-The plan is passed explicitly: to the joint training layer as pi05's ``attention_fn`` (``joint_attention``), to the
-prefix-only and suffix-only passes as the ``block_plan`` keyword of the language model's forward (``dispatch_attention``).
-Without a plan the kernel is transformers' eager one; a plan whose lengths do not match the attention is an error.
+This is the ``block_sparse`` kernel of temporal/kernel_protocol.py: ``BlockPlan`` is its LayoutPlan. How a plan reaches
+the attention (pi05's ``attention_fn`` for the joint training layer, the ``block_plan`` keyword of the language
+model's forward for the prefix-only and suffix-only passes) is temporal/attention_kernels.py, the same for every kernel.
 """
 
 from __future__ import annotations
@@ -34,6 +34,9 @@ import torch
 from torch import Tensor
 
 from .attention_layout import TokenLayout, rule_matrix
+from .kernel_protocol import AttentionKernel, LayoutPlan, key_padding_mask
+
+__all__ = ["AttentionBlock", "BlockPlan", "BlockSparseKernel", "blockwise_attention", "key_padding_mask", "plan_blocks"]
 
 
 @dataclass(frozen=True)
@@ -43,10 +46,13 @@ class AttentionBlock:
 
 
 @dataclass(frozen=True)
-class BlockPlan:
+class BlockPlan(LayoutPlan):
     q_len: int
     k_len: int
     blocks: tuple[AttentionBlock, ...]
+
+    def attend(self, module, query, key, value, attention_mask, scaling, dropout=0.0):
+        return blockwise_attention(module, query, key, value, attention_mask, scaling, self, dropout=dropout)
 
     @property
     def density(self) -> float:
@@ -96,25 +102,6 @@ def _build_plan(row_groups: tuple[int, ...], col_groups: tuple[int, ...], mode: 
     return BlockPlan(len(row_groups), len(col_groups), tuple(blocks))
 
 
-def key_padding_mask(col_pads: Tensor) -> Tensor:
-    """(B, Tk) bool, True = real token -> (B, 1, 1, Tk) additive mask (0 / pi05's masked value), broadcast over rows.
-
-    Only for attention evaluated by a plan: the plan's blocks carry the layout's group rules, this mask the padding.
-    """
-    from lerobot.policies.common.vla_utils import prepare_attention_masks_4d
-
-    return prepare_attention_masks_4d(col_pads[:, None, :])  # (B, 1, Tk) -> (B, 1, 1, Tk)
-
-
-def _check_eager_mask(query: Tensor, attention_mask: Tensor | None) -> None:
-    # A key-padding mask has lost the group rules: the eager kernel would let every row read every real key.
-    if attention_mask is not None and attention_mask.shape[-2] != query.shape[2]:
-        raise RuntimeError(
-            f"attention over {query.shape[2]} query rows got a mask with {attention_mask.shape[-2]} row(s) and no "
-            "matching block plan: a key_padding_mask is only valid where its plan evaluates the attention"
-        )
-
-
 def _repeat_kv(x: Tensor, n_rep: int) -> Tensor:
     # (B, H_kv, T, D) -> (B, H_kv * n_rep, T, D), as transformers' repeat_kv
     if n_rep == 1:
@@ -150,65 +137,10 @@ def blockwise_attention(module, query, key, value, attention_mask, scaling, plan
     return torch.cat(outputs, dim=2).transpose(1, 2).contiguous(), None
 
 
-_INSTALLED = False
-KERNEL_NAME = "temporalflow_block_sparse"  # transformers AttentionInterface name (GemmaAttention paths)
+class BlockSparseKernel(AttentionKernel):
+    """``attention_kernel=block_sparse``: the rows of each group over the columns their rule allows (plan_blocks)."""
 
+    name = "block_sparse"
 
-def _check_plan(plan: BlockPlan, query: Tensor, key: Tensor) -> None:
-    if (query.shape[2], key.shape[2]) != (plan.q_len, plan.k_len):
-        raise RuntimeError(
-            f"block plan for {plan.q_len} query rows x {plan.k_len} keys given to an attention over "
-            f"{query.shape[2]} x {key.shape[2]}: the plan was made for another layout"
-        )
-
-
-def dispatch_attention(module, query, key, value, attention_mask, scaling=None, dropout=0.0, block_plan=None,
-                       **kwargs):
-    """eager_attention_forward's signature plus ``block_plan``: the plan's blocks, or eager without one.
-
-    ``block_plan`` reaches here as a keyword of the language model's forward, which transformers' GemmaAttention
-    (via LeRobot's PiGemma decoder layers) hands on to its attention interface."""
-    from transformers.models.gemma import modeling_gemma
-
-    if scaling is None:
-        scaling = module.scaling
-    if block_plan is None:
-        _check_eager_mask(query, attention_mask)
-        return modeling_gemma.eager_attention_forward(
-            module, query, key, value, attention_mask, scaling, dropout=dropout, **kwargs
-        )
-    _check_plan(block_plan, query, key)
-    return blockwise_attention(module, query, key, value, attention_mask, scaling, block_plan, dropout=dropout)
-
-
-def joint_attention(self_attn, query, key, value, attention_mask, scaling, part: str,
-                    plan: BlockPlan | None = None) -> Tensor:
-    """pi05's ``attention_fn`` hook of the joint layer (``modeling_pi05.compute_layer_complete``'s ``attend``): the
-    plan's blocks, or transformers' eager kernel (pi05's default) without one. ``part`` is "vlm"/"action" only under
-    knowledge insulation, whose split rows the plan does not describe: eager there.
-    ``plan`` is bound by the caller (functools.partial), so a gradient-checkpointing recompute in backward evaluates
-    the same blocks."""
-    from transformers.models.gemma import modeling_gemma
-
-    if plan is None or part != "all":
-        _check_eager_mask(query, attention_mask)
-        return modeling_gemma.eager_attention_forward(self_attn, query, key, value, attention_mask, scaling)[0]
-    _check_plan(plan, query, key)
-    return blockwise_attention(self_attn, query, key, value, attention_mask, scaling, plan)[0]
-
-
-def install() -> None:
-    """Register the plan-aware kernel with transformers' public AttentionInterface (idempotent).
-
-    The joint training layer takes the kernel through pi05's own ``attention_fn`` argument (``joint_attention``);
-    the prefix-only / suffix-only passes run transformers' GemmaAttention, which dispatches on
-    ``config._attn_implementation`` through this registry (the caller sets ``KERNEL_NAME`` where pi05 sets "eager",
-    modeling_pi05.py sample_actions / denoise_step) and passes the plan as the ``block_plan`` keyword.
-    """
-    global _INSTALLED
-    if _INSTALLED:  # entered on every forward and denoising step: nothing to redo
-        return
-    from transformers import AttentionInterface
-
-    AttentionInterface.register(KERNEL_NAME, dispatch_attention)
-    _INSTALLED = True
+    def plan(self, rows: TokenLayout, cols: TokenLayout, mode: str, device) -> BlockPlan:
+        return plan_blocks(rows, cols, mode, device)

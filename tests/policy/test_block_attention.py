@@ -1,4 +1,5 @@
-"""The block-sparse joint attention equals pi05's dense masked eager attention, and is what the policy runs."""
+"""The block-sparse joint attention equals pi05's dense masked eager attention, and is what the policy runs (flex
+too: its own tests are tests/policy/test_attention_kernels.py)."""
 
 import pytest
 import torch
@@ -7,13 +8,8 @@ from transformers.models.gemma import modeling_gemma
 from lerobot_temporalflow.temporal import TokenGroup, build_attention_mask
 from lerobot_temporalflow.temporal.attention_layout import TokenLayout
 from lerobot_temporalflow.temporal import block_attention
-from lerobot_temporalflow.temporal.block_attention import (
-    blockwise_attention,
-    dispatch_attention,
-    joint_attention,
-    key_padding_mask,
-    plan_blocks,
-)
+from lerobot_temporalflow.temporal.attention_kernels import dispatch_attention, joint_attention
+from lerobot_temporalflow.temporal.block_attention import blockwise_attention, key_padding_mask, plan_blocks
 from lerobot.policies.common.vla_utils import prepare_attention_masks_4d
 from tests.numerics import assert_equal_up_to_summation_order, magnitude
 from tests.policy.tiny import make_policy_and_processors, training_batch
@@ -130,15 +126,19 @@ def test_a_layout_is_planned_on_the_host_never_from_a_device_tensor():
 
 
 @pytest.mark.parametrize("mode", ["queries", "multi_frame"])
-def test_policy_block_sparse_matches_dense_and_is_used(tiny_dataset, mode, monkeypatch):
+def test_policy_block_sparse_and_flex_match_dense_and_are_used(tiny_dataset, mode, monkeypatch):
+    from lerobot_temporalflow.temporal import flex_kernel
+
     runs = {}
-    for kernel in ("dense", "block_sparse"):
+    for kernel in ("dense", "block_sparse", "flex"):
         policy, pre, _ = make_policy_and_processors(tiny_dataset.meta, seed=3, history_mode=mode,
                                                     attention_kernel=kernel)
         batch = pre(training_batch(tiny_dataset, policy.config))
         calls = []
-        real = block_attention.blockwise_attention
-        monkeypatch.setattr(block_attention, "blockwise_attention", lambda *a, **kw: calls.append(1) or real(*a, **kw))
+        for module, name in ((block_attention, "blockwise_attention"), (flex_kernel, "flex_attention_forward")):
+            real = getattr(module, name)
+            monkeypatch.setattr(module, name,
+                                lambda *a, _real=real, _name=name, **kw: calls.append(_name) or _real(*a, **kw))
         policy.train()
         torch.manual_seed(7)  # same noise and time draws
         loss, info = policy.forward(batch)
@@ -148,20 +148,25 @@ def test_policy_block_sparse_matches_dense_and_is_used(tiny_dataset, mode, monke
         noise = torch.randn(4, policy.config.chunk_size, policy.config.max_action_dim, generator=torch.Generator().manual_seed(1))
         actions = policy._predict_chunk(batch, noise=noise)
         monkeypatch.undo()
-        runs[kernel] = (loss.detach(), info, grads, actions, len(calls))
-    (l_d, i_d, g_d, a_d, n_d), (l_s, i_s, g_s, a_s, n_s) = runs["dense"], runs["block_sparse"]
+        runs[kernel] = (loss.detach(), info, grads, actions, calls)
     steps = policy.config.num_inference_steps  # denoising steps
-    # every layer (2) of the training pass, the prefix pass and each denoising step went through the plan
-    assert n_d == 0 and n_s == 2 * (1 + 1 + steps)
-    # the same values in another fp32 summation order (tests/numerics.py)
-    assert_equal_up_to_summation_order(l_s, l_d, what="loss")
-    for key in ("action_loss", "flow_loss") if mode == "queries" else ("action_loss",):
-        assert_equal_up_to_summation_order(i_s[key], i_d[key], what=key)
-    assert g_s.keys() == g_d.keys()
+    # every layer (2) of the training pass, the prefix pass and each denoising step went through the kernel's plan
+    planned = 2 * (1 + 1 + steps)
+    assert runs["dense"][4] == []
+    assert runs["block_sparse"][4] == ["blockwise_attention"] * planned
+    assert runs["flex"][4] == ["flex_attention_forward"] * planned
+    l_d, i_d, g_d, a_d, _ = runs["dense"]
     scale = magnitude(*g_d.values())
-    for n in g_d:
-        assert_equal_up_to_summation_order(g_s[n], g_d[n], scale=scale, what=f"gradient {n}")
-    assert_equal_up_to_summation_order(a_s, a_d, what="actions")
+    for kernel in ("block_sparse", "flex"):
+        l_s, i_s, g_s, a_s, _ = runs[kernel]
+        # the same values in another fp32 summation order (tests/numerics.py)
+        assert_equal_up_to_summation_order(l_s, l_d, what=f"{kernel} loss")
+        for key in ("action_loss", "flow_loss") if mode == "queries" else ("action_loss",):
+            assert_equal_up_to_summation_order(i_s[key], i_d[key], what=f"{kernel} {key}")
+        assert g_s.keys() == g_d.keys()
+        for n in g_d:
+            assert_equal_up_to_summation_order(g_s[n], g_d[n], scale=scale, what=f"{kernel} gradient {n}")
+        assert_equal_up_to_summation_order(a_s, a_d, what=f"{kernel} actions")
 
 
 def test_a_plan_first_made_in_inference_mode_serves_a_training_backward():

@@ -1,8 +1,10 @@
 """Equalities the review checked by hand (issue 22 §5), pinned.
 
 - The training forward's velocity is the denoising step's velocity at the same x_t and t (full prefix pass,
-  history_cache=naive) in every history mode, with both attention kernels, over a batch that mixes prompt lengths,
+  history_cache=naive) in every history mode, with every attention kernel, over a batch that mixes prompt lengths,
   an absent camera and episode-start history.
+- The flex kernel equals block_sparse to summation order (training forward and backward, the background history
+  pass, the cached replan), and a deliberately wrong flex mask is caught.
 - Knowledge insulation changes gradients, never values.
 - q8_only / q15_only train on their own interval and read only their own frames.
 - history_mode=mem is LeRobot's own pi0.5 ``use_visual_memory`` path, bit for bit.
@@ -24,7 +26,7 @@ from tests.numerics import assert_equal_up_to_summation_order, magnitude
 from tests.policy.tiny import HEAD, WRIST, make_policy_and_processors, make_tiny_pi05_policy, training_batch
 
 MODES = ("queries", "q8_only", "q15_only", "multi_frame", "none")  # HISTORY_MODES but mem (its own test below)
-KERNELS = ("block_sparse", "dense")
+KERNELS = ("block_sparse", "dense", "flex")  # configuration_temporalflow.ATTENTION_KERNELS
 # Three prompt lengths in one batch. The longest, "Task: push the red square to the left corner, State: <6 bins>;
 # \nAction: ", is at most 53 + 24 + 10 = 87 char tokens: a 96-token budget never cuts it (PromptTooLongError).
 TASKS = ("go", "push the square", "push the red square to the left corner")
@@ -111,6 +113,8 @@ def exact_in(mode: str, kernel: str) -> bool:
     softmax and weights @ V over every column, V8/V15 included (masked: exact zeros); the denoising step has dropped
     those columns first (action_readable_cache). Same non-zero terms over a longer reduction, so the sums block
     differently: 2.4e-7 at most measured on |v| ~ 1.8 (a few fp32 ulps), bitwise once the step keeps every column.
+    flex on CPU is torch's eager flex operator: dense's products over the full score matrix (a masked score is -inf
+    where eager adds -2.4e38, both exp to exactly 0), so it behaves as dense here.
     multi_frame / none: actions read every column, nothing is dropped: bitwise."""
     return kernel == "block_sparse" or mode in ("multi_frame", "none")
 
@@ -229,7 +233,7 @@ def test_knowledge_insulation_changes_gradients_not_values(tiny_dataset, kernel)
         assert all(torch.equal(f0[rho], f1[rho]) for rho in f0)
     else:
         # KI's split rows are evaluated by pi05's eager kernel over the full layout mask (the block plan describes
-        # unsplit rows only, block_attention.joint_attention): the same values in another fp32 summation order
+        # unsplit rows only, attention_kernels.joint_attention): the same values in another fp32 summation order
         # (a few ulps of the largest per-element loss, ~8; tests/numerics.py)
         assert_equal_up_to_summation_order(l1, l0, what="loss")
         assert_equal_up_to_summation_order(a1, a0, what="per-element action loss")
@@ -337,7 +341,15 @@ def test_mem_is_lerobots_pi05_visual_memory_bit_for_bit(tiny_dataset, kernel):
     (l0, s0, g0, c0), (l1, s1, g1, c1) = runs
     assert torch.equal(l0, l1) and torch.equal(s0, s1)
     assert g0.keys() == g1.keys() and len(g0) > 0
-    assert all(torch.equal(g0[n], g1[n]) for n in g0), [n for n in g0 if not torch.equal(g0[n], g1[n])][:5]
+    if kernel == "flex":
+        # flex's forward is eager's products and softmax (bitwise above); its backward is torch's
+        # sdpa_dense_backward (softmax's gradient written out), not autograd through eager's softmax: the same
+        # gradients in another fp32 summation order
+        scale = magnitude(*g1.values())
+        for n in g0:
+            assert_equal_up_to_summation_order(g0[n], g1[n], scale=scale, what=f"gradient {n}")
+    else:
+        assert all(torch.equal(g0[n], g1[n]) for n in g0), [n for n in g0 if not torch.equal(g0[n], g1[n])][:5]
     assert torch.equal(c0, c1)
     # pi05's memory is live here: other past frames, other actions for the rows that have them
     past = {**batch, HEAD: batch[HEAD].clone()}
@@ -357,6 +369,137 @@ def test_mem_is_lerobots_pi05_visual_memory_bit_for_bit(tiny_dataset, kernel):
             ]))
     assert torch.equal(rollouts[0], rollouts[1])
     assert not torch.equal(rollouts[1][16], rollouts[1][0])
+
+
+# 5. The flex kernel is block_sparse's attention ----------------------------------------------------------------------
+def same_weights(a, b) -> None:
+    """Two policies built from one seed (make_policy_and_processors): the comparisons below compare kernels only."""
+    sa, sb = a.state_dict(), b.state_dict()
+    assert sa.keys() == sb.keys() and all(torch.equal(sa[n], sb[n]) for n in sa)
+
+
+def training_run(policy, batch, noise, time):
+    """lerobot-train's forward and backward at a fixed draw: (loss, log dict, velocity, decoded flow, gradients)."""
+    policy.train()
+    seen_flow = {}
+    real = policy.model.decode_flow
+
+    def decode(*args):
+        seen_flow.update(real(*args))
+        return seen_flow
+
+    policy.model.decode_flow = decode
+    try:
+        with drawn(policy.model, noise, time), velocities(policy.model) as seen:
+            loss, info = policy.forward(batch)
+            loss.backward()
+    finally:
+        del policy.model.decode_flow
+    grads = {n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None}
+    policy.zero_grad(set_to_none=True)
+    assert len(seen) == 1
+    return loss.detach(), info, seen[0], {rho: f.detach() for rho, f in seen_flow.items()}, grads
+
+
+def assert_same_training(got, want, what=""):
+    (l1, i1, v1, f1, g1), (l0, i0, v0, f0, g0) = got, want
+    ulps = [assert_equal_up_to_summation_order(l1, l0, what=f"{what} loss"),
+            assert_equal_up_to_summation_order(v1, v0, what=f"{what} velocity")]
+    for key in ("action_loss", "flow_loss"):
+        if key in i0:
+            ulps.append(assert_equal_up_to_summation_order(i1[key], i0[key], what=f"{what} {key}"))
+    assert f1.keys() == f0.keys()
+    ulps += [assert_equal_up_to_summation_order(f1[rho], f0[rho], what=f"{what} flow {rho}") for rho in f0]
+    assert g1.keys() == g0.keys() and len(g0) > 0
+    scale = magnitude(*g0.values())  # a model's gradients at the scale of all of them (tests/numerics.py)
+    ulps += [assert_equal_up_to_summation_order(g1[n], g0[n], scale=scale, what=f"{what} gradient {n}") for n in g0]
+    return max(ulps)
+
+
+@pytest.mark.parametrize("camera", ["all", "wrist_missing"])
+@pytest.mark.parametrize("mode", MODES)
+def test_flex_training_forward_and_backward_equal_block_sparse(built, mode, camera):
+    """The training pass (every row over every column: P_std, history, queries, actions) and its gradients."""
+    flex, batch = built(mode, "flex", camera)
+    block, batch_b = built(mode, "block_sparse", camera)
+    same_weights(flex, block)
+    actions = flex.prepare_action(batch)
+    generator = torch.Generator().manual_seed(3)
+    noise, time = torch.randn(actions.shape, generator=generator), torch.rand(actions.shape[0], generator=generator)
+    ulps = assert_same_training(training_run(flex, batch, noise, time), training_run(block, batch_b, noise, time))
+    print(f"{mode} {camera}: flex vs block_sparse training, max {ulps:.1f} ulps")
+
+
+def cached_replan(policy, batch, x_t, time):
+    """The async path's pieces as the policy composes them: each history frame's background pass in its role
+    (prepare_history_frame), the replan's prefix pass over P_std + queries on their K/V (encode_prefix_cached), and
+    one denoising step on that cached prefix."""
+    policy.eval()
+    model = policy.model
+    with torch.no_grad():
+        images, img_masks, tokens, masks, history = policy._model_inputs(batch)
+        frames = [model.prepare_history_frame(history.features[:, slot], rho)
+                  for slot, rho in enumerate(policy.config.history_frame_offsets)]
+        prefix_out, kv, pads, groups = model.encode_prefix_cached(images, img_masks, tokens, masks, frames)
+        kv, pads, groups = model.action_readable_cache(kv, pads, groups)
+        velocity = model.denoise_step(pads, kv, x_t, time, prefix_groups=groups)
+    return frames, prefix_out, kv, velocity
+
+
+@pytest.mark.parametrize("mode", ["queries", "q8_only", "q15_only", "multi_frame"])  # the modes with history
+def test_flex_background_pass_and_cached_replan_equal_block_sparse(built, mode):
+    flex, batch = built(mode, "flex", "all")
+    block, batch_b = built(mode, "block_sparse", "all")
+    same_weights(flex, block)
+    actions = flex.prepare_action(batch)
+    generator = torch.Generator().manual_seed(4)
+    x_t, time = torch.randn(actions.shape, generator=generator), torch.rand(actions.shape[0], generator=generator)
+    (f_frames, f_out, f_kv, f_v), (b_frames, b_out, b_kv, b_v) = (cached_replan(flex, batch, x_t, time),
+                                                                  cached_replan(block, batch_b, x_t, time))
+    ulps = []
+    for f_frame, b_frame in zip(f_frames, b_frames, strict=True):  # the background pass, layer by layer
+        assert f_frame.rho == b_frame.rho
+        for (fk, fv, _), (bk, bv, _) in zip(f_frame.layers, b_frame.layers, strict=True):
+            ulps += [assert_equal_up_to_summation_order(fk, bk, what=f"V{f_frame.rho} keys"),
+                     assert_equal_up_to_summation_order(fv, bv, what=f"V{f_frame.rho} values")]
+    # the replan's rows (P_std, queries) and its action-readable cache, layer by layer
+    ulps.append(assert_equal_up_to_summation_order(f_out, b_out, what="cached prefix states"))
+    for (fk, fv, _), (bk, bv, _) in zip(f_kv, b_kv, strict=True):
+        ulps += [assert_equal_up_to_summation_order(fk, bk, what="cached keys"),
+                 assert_equal_up_to_summation_order(fv, bv, what="cached values")]
+    ulps.append(assert_equal_up_to_summation_order(f_v, b_v, what="velocity on the cached prefix"))
+    print(f"{mode}: flex vs block_sparse background pass + cached replan, max {max(ulps):.1f} ulps")
+
+
+def test_a_wrong_flex_mask_is_caught(built, monkeypatch):
+    """The comparison above can fail: flex with a rule that lets the action rows read V8 (eq. jointattn forbids it)
+    moves the training velocity by more than summation order explains; the right rule passes in the same run."""
+    from lerobot_temporalflow.temporal import TokenGroup, flex_kernel
+    from lerobot_temporalflow.temporal.attention_layout import rule_matrix
+
+    flex, batch = built("queries", "flex", "all")
+    block, batch_b = built("queries", "block_sparse", "all")
+    actions = flex.prepare_action(batch)
+    generator = torch.Generator().manual_seed(5)
+    noise, time = torch.randn(actions.shape, generator=generator), torch.rand(actions.shape[0], generator=generator)
+    want = training_velocity(block, batch_b, noise, time)
+
+    def wrong_rule(mode):
+        rule = rule_matrix(mode).clone()
+        rule[TokenGroup.ACTION, TokenGroup.HISTORY_8] = True
+        return rule
+
+    flex_kernel._plan.cache_clear()  # the kept BlockMasks were made with the right rule
+    monkeypatch.setattr(flex_kernel, "rule_matrix", wrong_rule)
+    try:
+        wrong = training_velocity(flex, batch, noise, time)
+    finally:
+        monkeypatch.undo()
+        flex_kernel._plan.cache_clear()
+    with pytest.raises(AssertionError, match="more than summation order explains") as refused:
+        assert_equal_up_to_summation_order(wrong, want, what="velocity, actions reading V8")
+    print(refused.value)
+    assert_equal_up_to_summation_order(training_velocity(flex, batch, noise, time), want, what="velocity")
 
 
 # docs/method_choices.md ---------------------------------------------------------------------------------------------
