@@ -108,11 +108,30 @@ def train_stage(run: Path, train_root: Path, row: str, seed: int, a) -> Path:
             extra.append(f"--policy.flow_loss_weight={lam}")
         if row in EMA_ROWS:
             extra.append("--ema.type=warmup")
+        init = init_checkpoint(a, seed)
+        if init is not None:  # fine-tuning: the backbone from a trained single-frame policy, the temporal part fresh
+            extra.append(f"--policy.init_from_pi05={init}")
         cmd = tiny_train_argv(train_root, out, steps=a.steps, batch_size=a.batch_size, seed=seed, extra=extra)
     run_logged(["nice", "-n", str(a.nice), *cmd], log)
     if not done.is_file():
         raise RuntimeError(f"{row} seed {seed}: lerobot-train wrote no checkpoint at {done}; see {log}")
     return last / weights_dir(row)
+
+
+def init_checkpoint(a, seed: int) -> Path | None:
+    """--init-from with this seed filled in: the pretrained single-frame checkpoint a row-seed is fine-tuned from
+    (``{seed}`` in the path: each seed from its own pretraining), or None. Checked before any training starts."""
+    if not a.init_from:
+        return None
+    path = Path(a.init_from.format(seed=seed)).resolve()
+    if not (path / "model.safetensors").is_file() or not (path / "config.json").is_file():
+        raise SystemExit(f"--init-from {a.init_from}: {path} is not a trained checkpoint (no model.safetensors / "
+                         "config.json; a pretrained_model directory of the same model_size was expected)")
+    mode = json.loads((path / "config.json").read_text()).get("history_mode")
+    if mode != "none":
+        raise SystemExit(f"--init-from {a.init_from}: {path} has history_mode={mode!r}; the regime fine-tunes from a "
+                         "single-frame policy (history_mode='none', the pi05 row)")
+    return path
 
 
 def training_seconds(run: Path) -> float:
@@ -172,14 +191,15 @@ EVAL_SETTINGS = {
 }
 
 
-def eval_settings(root: Path, row: str, seed: int, a) -> dict:
-    """The final checkpoint of a finished row-seed under every EVAL_SETTINGS entry (the trained setting is its eval
-    stage's), each as the eval stage runs; kept as <row>_seed<k>_settings.json."""
+def eval_settings(root: Path, row: str, seed: int, a, names=tuple(EVAL_SETTINGS)) -> dict:
+    """The final checkpoint of a finished row-seed under the EVAL_SETTINGS entries ``names`` (the trained setting is
+    its eval stage's), each as the eval stage runs; kept as <row>_seed<k>_settings.json."""
     run = root / "runs" / row / f"seed{seed}"
     kept = Path(a.results) / f"{row}_seed{seed}_settings.json" if a.results else None
     found = json.loads(kept.read_text()) if kept is not None and kept.is_file() else {}
     ckpt = run / "train" / "checkpoints" / "last" / weights_dir(row)
-    for name, overrides in EVAL_SETTINGS.items():
+    for name in names:
+        overrides = EVAL_SETTINGS[name]
         if name in found:
             continue
         if not ckpt.is_dir():
@@ -310,7 +330,9 @@ def row_seed(root: Path, row: str, seed: int, a) -> dict:
     t = time.perf_counter()
     ev = eval_stage(run, ckpt, a)
     times["eval_s"] = time.perf_counter() - t
+    init = init_checkpoint(a, seed)
     result = {"row": row, "seed": seed, "steps": a.steps, "batch_size": a.batch_size, "heldout": heldout,
+              "init_from": None if init is None else str(init),
               "diagnose": {c: v.get("relative_change", {}) for c, v in diag["loss"].items() if c != "correct"},
               "flow_epe": {rho: {"model": f["epe_px"]["mean"], "zero": f["zero_flow_epe_px"]["mean"]}
                            for rho, f in diag.get("flow", {}).items() if "epe_px" in f},
@@ -521,11 +543,12 @@ def table(root: Path, results: Path | None = None) -> str:
         return "no row-seed has finished yet"
     budgets = {}
     for d, p in found.values():
-        budgets.setdefault((d["steps"], d["batch_size"]), []).append(p)
+        budgets.setdefault((d["steps"], d["batch_size"], bool(d.get("init_from"))), []).append(p)
     if len(budgets) > 1:  # one table is one budget: rows trained for different steps are not comparable
         raise ValueError("these results were trained with different budgets; print one --out / --results pair at a "
-                         "time: " + "; ".join(f"{s} steps x batch {b}: {', '.join(str(p) for p in ps[:3])}"
-                                              f"{' …' if len(ps) > 3 else ''}" for (s, b), ps in budgets.items()))
+                         "time: " + "; ".join(f"{s} steps x batch {b}{', fine-tuned' if f else ''}: "
+                                              f"{', '.join(str(p) for p in ps[:3])}{' …' if len(ps) > 3 else ''}"
+                                              for (s, b, f), ps in budgets.items()))
     h = done[0]["heldout"]
     prim, other = primary_split(h), h["other"]
     episodes = len(set(h["per_frame"]["episode"]))
@@ -534,7 +557,11 @@ def table(root: Path, results: Path | None = None) -> str:
         f"Held-out: {episodes} episodes, {prim['frames']} primary frames (ambiguous, full history for every twin) + "
         f"{other['frames']} other scored frames"
         + (f" + {h['pre_roll']['frames']} pre-roll frames" if "pre_roll" in h else "")
-        + f", {h.get('noise_draws', 1)} noise/time draw(s) per frame, the same for every model. Single-frame bounds "
+        + f", {h.get('noise_draws', 1)} noise/time draw(s) per frame, the same for every model."
+        + (" Every row-seed fine-tuned from a trained single-frame checkpoint (--policy.init_from_pi05), "
+           f"{len({d['init_from'] for d in done})} in all, e.g. {min(d['init_from'] for d in done)}."
+           if done[0].get("init_from") else "")
+        + " Single-frame bounds "
         f"on the primary frames (normalized action units): flow-matching loss {prim['flow_matching_bound']:.4f} (the "
         f"Bayes-optimal single-frame velocity at the same draws), squared chunk error {prim['mse_bound']:.4f} for "
         "the best point prediction"
@@ -773,6 +800,10 @@ def main(argv=None):
                    help="episodes of the single-frame oracle's closed-loop ceiling (0: skip it)")
     p.add_argument("--results", default=str(REPO / "docs" / "history_task_runs_v2"),
                    help="finished row-seeds are kept here (and skipped from here); '' to keep nothing")
+    p.add_argument("--init-from", default="",
+                   help="fine-tune every row-seed from this single-frame checkpoint (--policy.init_from_pi05; "
+                        "'{seed}' in it becomes the seed), e.g. OUT/runs/pi05/seed{seed}/train/checkpoints/last/"
+                        "pretrained_model")
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--nice", type=int, default=10)
     p.add_argument("--quiet", action="store_true")
@@ -781,9 +812,9 @@ def main(argv=None):
                    help="re-read the kept rollout logs of finished row-seeds (and the oracle's) at the replans, and stop")
     p.add_argument("--curve", action="store_true",
                    help="closed-loop success of every saved checkpoint of the trained --rows / seeds, and stop")
-    p.add_argument("--eval-settings", action="store_true",
-                   help="evaluate the final checkpoint of the trained --rows / seeds under every EVAL_SETTINGS entry "
-                        "(eval-time --policy.* overrides), and stop")
+    p.add_argument("--eval-settings", nargs="*", choices=list(EVAL_SETTINGS), default=None, metavar="SETTING",
+                   help="evaluate the final checkpoint of the trained --rows / seeds under these EVAL_SETTINGS entries "
+                        f"(eval-time --policy.* overrides; none named: all of {', '.join(EVAL_SETTINGS)}), and stop")
     p.add_argument("--train-only", action="store_true",
                    help="train (or resume) every row-seed and stop; a later run without it measures them")
     p.add_argument("--picture", type=Path, default=None,
@@ -801,15 +832,18 @@ def main(argv=None):
     if a.curve:
         seeds = a.only_seeds if a.only_seeds is not None else range(a.seeds)
         return [success_curve(root, row, seed, a) for row in a.rows for seed in seeds]
-    if a.eval_settings:
+    if a.eval_settings is not None:
         seeds = a.only_seeds if a.only_seeds is not None else range(a.seeds)
-        return [eval_settings(root, row, seed, a) for row in a.rows for seed in seeds]
+        names = a.eval_settings or list(EVAL_SETTINGS)
+        return [eval_settings(root, row, seed, a, names) for row in a.rows for seed in seeds]
     if not a.train_only:
         prepare_data(root, a)
     elif not (root / "data" / "train" / "temporal_flow").is_dir():
         raise SystemExit(f"--train-only: no labelled training recording at {root / 'data' / 'train'} yet")
     seeds = a.only_seeds if a.only_seeds is not None else range(a.seeds)
     order = [(row, seed) for seed in seeds for row in a.rows]  # every row's seed 0 first
+    for seed in seeds:
+        init_checkpoint(a, seed)  # a wrong --init-from stops here, not after the first trainings
     with ThreadPoolExecutor(max_workers=a.jobs) as pool:
         results = list(pool.map(lambda rs: row_seed(root, rs[0], rs[1], a), order))
     if a.train_only:

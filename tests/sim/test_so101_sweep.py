@@ -3,6 +3,7 @@ joint-position state, different action chunks), and the runner of its experiment
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -276,6 +277,44 @@ def test_experiment_runs_every_stage_and_resumes_a_killed_training(tmp_path):
     res = subprocess.run([*cmd[:2], f"--out={tmp_path / 'elsewhere'}", "--table", f"--results={tmp_path / 'kept'}"],
                          env=_env(), capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert "| pi05 | 1 |" in res.stdout and "| queries_l1 | 1 |" in res.stdout, res.stdout + res.stderr
+    # closed loop apart from the direction: the eval-time settings of a finished row-seed, and an EMA row's curve
+    # (LeRobot's --ema.type, evaluated with the averaged weights at every checkpoint)
+    base = [a for a in cmd if not a.startswith("--rows") and a not in ("pi05", "queries_l1")]
+    # (one setting and a one-checkpoint EMA training: the reduced run's time)
+    res = subprocess.run([*base, "--rows", "queries_l1", "--eval-settings", "replan_every_4"], env=_env(),
+                         capture_output=True, text=True, timeout=900, cwd=tmp_path)
+    assert res.returncode == 0, (res.stdout + res.stderr)[-4000:]
+    settings = json.loads((tmp_path / "kept" / "queries_l1_seed0_settings.json").read_text())
+    assert list(settings) == ["replan_every_4"] and settings["replan_every_4"]["n"] == 1
+    every_4 = settings["replan_every_4"]["replans"]
+    assert every_4["replans"] + every_4["at_end_replans"] == 25  # 100 steps, a chunk every 4
+    for flags in (["--train-only"], ["--curve"]):
+        res = subprocess.run([*base, "--rows", "queries_l1_ema", "--steps=2", *flags], env=_env(), capture_output=True,
+                             text=True, timeout=900, cwd=tmp_path)
+        assert res.returncode == 0, (res.stdout + res.stderr)[-4000:]
+    ema_run = out / "runs" / "queries_l1_ema" / "seed0" / "train" / "checkpoints"
+    assert (ema_run / "last" / "pretrained_model_ema" / "model.safetensors").is_file()
+    curve = json.loads((tmp_path / "kept" / "queries_l1_ema_seed0_curve.json").read_text())
+    assert [c["step"] for c in curve] == [2] and "roughness_rad" in curve[0]["replans"]
+    assert (out / "runs" / "queries_l1_ema" / "seed0" / "curve" / "000002" / "eval_info.json").is_file()
+    # issue 32's fine-tuning regime: a queries row-seed from the pi05 row-seed's checkpoint of the same seed
+    tuned = tmp_path / "tuned"
+    (tuned / "data").mkdir(parents=True)
+    (tuned / "data" / "train").symlink_to(out / "data" / "train")
+    init = str(out / "runs" / "pi05" / "seed{seed}" / "train" / "checkpoints" / "last" / "pretrained_model")
+    res = subprocess.run([*base[:2], f"--out={tuned}", "--rows", "queries_l0", "--seeds=1", "--steps=2",
+                          "--save-every=2", "--train-only", "--quiet", "--nice=0", f"--init-from={init}"],
+                         env=_env(), capture_output=True, text=True, timeout=900, cwd=tmp_path)
+    assert res.returncode == 0, (res.stdout + res.stderr)[-4000:]
+    log = next((tuned / "runs" / "queries_l0" / "seed0").glob("train.*.log")).read_text()
+    # the backbone from the single-frame checkpoint; only the temporal pathway (tokens, queries, decoders) fresh
+    assert re.search(r"init_from_pi05=\S+/pi05/seed0/\S+: backbone loaded; 23 new temporal parameters start fresh: "
+                     r"\['model\.temporal\.tokens\.frame_embed'", log), log[-3000:]
+    res = subprocess.run([*cmd[:2], f"--out={out}", "--table", f"--results={tmp_path / 'kept'}"],
+                         env=_env(), capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert "| queries_l1_seed0 | replan_every_4 | 0/1 |" in res.stdout or "| queries_l1_seed0 | replan_every_4 | 1/1 |" \
+        in res.stdout, res.stdout
+    assert "| queries_l1_ema_seed0 |" in res.stdout and "Closed-loop precision" in res.stdout, res.stdout
 
 
 def _padded_group(seed=0):
@@ -566,3 +605,32 @@ def test_bound_excess_is_paired_per_frame_with_an_interval_across_episodes():
     assert mean == pytest.approx(1 / 3)
     assert half == pytest.approx(exp.T95[2] * np.std([0.3, 0.2, 0.5], ddof=1) / np.sqrt(3))
     assert exp.bound_excess({"per_frame": {"flow_matching_loss": [0.1], "flow_matching_bound": [0.0]}}) is None
+
+
+def test_init_from_names_each_seeds_single_frame_checkpoint_and_refuses_anything_else(tmp_path):
+    """--init-from (issue 32's fine-tuning regime): '{seed}' picks each seed's own pretraining; a folder that is not
+    a trained checkpoint, or a checkpoint with history, is refused before any training, naming the path."""
+    import argparse
+
+    exp = _experiment_module()
+    for seed, mode in ((0, "none"), (1, "queries")):
+        ckpt = tmp_path / "runs" / "pi05" / f"seed{seed}" / "pretrained_model"
+        ckpt.mkdir(parents=True)
+        (ckpt / "model.safetensors").write_bytes(b"")
+        (ckpt / "config.json").write_text(json.dumps({"type": "temporalflow", "history_mode": mode}))
+    a = argparse.Namespace(init_from=str(tmp_path / "runs" / "pi05" / "seed{seed}" / "pretrained_model"))
+    assert exp.init_checkpoint(a, 0) == (tmp_path / "runs" / "pi05" / "seed0" / "pretrained_model").resolve()
+    with pytest.raises(SystemExit, match=r"seed1/pretrained_model has history_mode='queries'"):
+        exp.init_checkpoint(a, 1)
+    with pytest.raises(SystemExit, match=r"seed2/pretrained_model is not a trained checkpoint"):
+        exp.init_checkpoint(a, 2)
+    assert exp.init_checkpoint(argparse.Namespace(init_from=""), 0) is None
+    # one table is one regime: fine-tuned rows next to rows trained from scratch are refused
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    loss = [0.5, 0.3, 9.0, 0.4, 0.2, 0.6, 9.0]
+    (kept / "queries_l1_seed0.json").write_text(json.dumps(dict(_kept("queries_l1", 0, loss), init_from="/x")))
+    assert "fine-tuned from a trained single-frame checkpoint" in exp.table(tmp_path / "out", kept)
+    (kept / "queries_l0_seed0.json").write_text(json.dumps(_kept("queries_l0", 0, loss)))
+    with pytest.raises(ValueError, match="2000 steps x batch 4, fine-tuned"):
+        exp.table(tmp_path / "out", kept)
