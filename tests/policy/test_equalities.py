@@ -127,9 +127,13 @@ def assert_same_velocity(got, want, exact):
 
 
 # 1. Training forward == inference step -----------------------------------------------------------------------------
+# flex on CPU is the slowest kernel by far (torch's eager flex operator over the full score matrix): it is checked
+# here on one mode and both camera sets; section 5 pins it to block_sparse in every mode.
+KERNEL_MODES = [(m, k) for m in MODES for k in KERNELS if k != "flex" or m == "queries"]
+
+
 @pytest.mark.parametrize("camera", ["all", "wrist_missing"])
-@pytest.mark.parametrize("kernel", KERNELS)
-@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize(("mode", "kernel"), KERNEL_MODES)
 def test_training_velocity_is_the_denoising_step_velocity(built, mode, kernel, camera, monkeypatch):
     policy, batch = built(mode, kernel, camera)
     # the batch really mixes what it claims to: three prompt lengths, a masked camera, padded and valid history
