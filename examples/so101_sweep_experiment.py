@@ -821,6 +821,7 @@ def main(argv=None):
                    help="draw one ambiguous moment with the seed-0 pi05 and queries_l1 models to this PNG and stop")
     a = p.parse_args(argv)
     root = a.out.resolve()
+    seeds = a.only_seeds if a.only_seeds is not None else range(a.seeds)
     if a.table:
         print(table(root, a.results or None))
         return None
@@ -830,17 +831,14 @@ def main(argv=None):
     if a.replans:
         return refresh_replans(root, a)
     if a.curve:
-        seeds = a.only_seeds if a.only_seeds is not None else range(a.seeds)
         return [success_curve(root, row, seed, a) for row in a.rows for seed in seeds]
     if a.eval_settings is not None:
-        seeds = a.only_seeds if a.only_seeds is not None else range(a.seeds)
         names = a.eval_settings or list(EVAL_SETTINGS)
         return [eval_settings(root, row, seed, a, names) for row in a.rows for seed in seeds]
     if not a.train_only:
         prepare_data(root, a)
     elif not (root / "data" / "train" / "temporal_flow").is_dir():
         raise SystemExit(f"--train-only: no labelled training recording at {root / 'data' / 'train'} yet")
-    seeds = a.only_seeds if a.only_seeds is not None else range(a.seeds)
     order = [(row, seed) for seed in seeds for row in a.rows]  # every row's seed 0 first
     for seed in seeds:
         init_checkpoint(a, seed)  # a wrong --init-from stops here, not after the first trainings

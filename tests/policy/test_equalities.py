@@ -23,7 +23,7 @@ from lerobot_temporalflow.constants import flow_key, flow_mask_key
 from lerobot_temporalflow.temporal import masked_flow_loss
 from tests.inference.test_policy_history import configured, raw_obs
 from tests.numerics import assert_equal_up_to_summation_order, magnitude
-from tests.policy.tiny import HEAD, WRIST, make_policy_and_processors, make_tiny_pi05_policy, training_batch
+from tests.policy.tiny import HEAD, WRIST, drawn, make_policy_and_processors, make_tiny_pi05_policy, training_batch
 
 MODES = ("queries", "q8_only", "q15_only", "multi_frame", "none")  # HISTORY_MODES but mem (its own test below)
 KERNELS = ("block_sparse", "dense", "flex")  # configuration_temporalflow.ATTENTION_KERNELS
@@ -47,17 +47,6 @@ def velocities(model):
         yield seen
     finally:
         handle.remove()
-
-
-@contextlib.contextmanager
-def drawn(model, noise, time):
-    """policy.forward draws exactly this noise and time (instance attributes shadow PI05Pytorch's samplers)."""
-    model.sample_noise = lambda shape, device: noise.to(device)
-    model.sample_time = lambda bsize, device: time.to(device)
-    try:
-        yield
-    finally:
-        del model.sample_noise, model.sample_time
 
 
 def training_velocity(policy, batch, noise, time):

@@ -4,14 +4,12 @@ PI05Policy.forward makes."""
 
 from __future__ import annotations
 
-import contextlib
-
 import pytest
 import torch
 
 from lerobot_temporalflow.modeling_temporalflow import TrainingLosses
 from tests.policy.readback import counted_read_backs, no_read_back
-from tests.policy.tiny import make_policy_and_processors, make_tiny_pi05_policy, training_batch
+from tests.policy.tiny import drawn, make_policy_and_processors, make_tiny_pi05_policy, training_batch
 
 
 @pytest.fixture(scope="module")
@@ -27,17 +25,6 @@ def single_frame(tiny_dataset):
     ours, pre, _ = make_policy_and_processors(tiny_dataset.meta, history_mode="none")
     yield ours, make_tiny_pi05_policy(tiny_dataset.meta), pre(training_batch(tiny_dataset, ours.config))
     ours.close()
-
-
-@contextlib.contextmanager
-def drawn(model, noise, time):
-    """policy.forward draws exactly this noise and time (instance attributes shadow PI05Pytorch's samplers)."""
-    model.sample_noise = lambda shape, device: noise.to(device)
-    model.sample_time = lambda bsize, device: time.to(device)
-    try:
-        yield
-    finally:
-        del model.sample_noise, model.sample_time
 
 
 def matched_draw(policy, batch, seed=5):

@@ -3,6 +3,8 @@ policies."""
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import torch
 
@@ -128,3 +130,14 @@ def make_tiny_pi05_policy(ds_meta, seed=0):
     policy.model = model
     policy.reset()
     return policy
+
+
+@contextlib.contextmanager
+def drawn(model, noise, time):
+    """policy.forward draws exactly this noise and time (instance attributes shadow PI05Pytorch's samplers)."""
+    model.sample_noise = lambda shape, device: noise.to(device)
+    model.sample_time = lambda bsize, device: time.to(device)
+    try:
+        yield
+    finally:
+        del model.sample_noise, model.sample_time
