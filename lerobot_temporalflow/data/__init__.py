@@ -1,19 +1,23 @@
-"""Label store sidecar, attach transform and labelling entry points for LeRobotDatasets."""
+"""Label store sidecar, attach transform, the training label join and labelling entry points for LeRobotDatasets."""
 
 from lerobot_temporalflow.data.attach import (
     FlowLabelDataset,
+    FlowLabelIterableDataset,
     attach_flow_labels,
     find_label_store,
     materialize_flow_labels,
 )
 from lerobot_temporalflow.data.label_store import LabelStore, StaleLabelsError
+from lerobot_temporalflow.data.training_labels import join_training_labels
 
 __all__ = [
     "FlowLabelDataset",
+    "FlowLabelIterableDataset",
     "LabelStore",
     "StaleLabelsError",
     "attach_flow_labels",
     "find_label_store",
+    "join_training_labels",
     "label_dataset",
     "materialize_flow_labels",
 ]

@@ -1,11 +1,14 @@
 """Attach the sidecar's labels to a LeRobotDataset's frames by global `index` (memory-mapped, no dataset copy), under
-the keys the policy consumes (constants.flow_key / flow_mask_key)."""
+the keys the policy consumes (constants.flow_key / flow_mask_key).
+
+``FlowLabelDataset`` is the one reader of a sidecar's labels: training joins them to its items through it (the
+plugin's make_dataset hook, data/training_labels.py), as do the diagnostics and any script that attaches labels."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import json
+import os
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -13,19 +16,24 @@ import torch
 from lerobot_temporalflow.constants import flow_key, flow_label_features, flow_mask_key
 from lerobot_temporalflow.data.label_store import LabelStore, StaleLabelsError, find_label_store
 
-__all__ = ["FlowLabelDataset", "StaleLabelsError", "attach_flow_labels", "find_label_store", "materialize_flow_labels",
-           "read_label_provenance", "write_label_provenance"]
+__all__ = ["FlowLabelDataset", "FlowLabelIterableDataset", "StaleLabelsError", "attach_flow_labels",
+           "find_label_store", "materialize_flow_labels", "read_label_provenance", "write_label_provenance"]
 
 # Labels copied into a dataset are plain columns: this file next to them says which camera (and embodiment) they were
 # computed for, as the sidecar's manifest does, so training can refuse labels of another camera.
 LABEL_PROVENANCE = "meta/temporal_flow_labels.json"
 
-
 class FlowLabelDataset(torch.utils.data.Dataset):
     """A LeRobotDataset whose items also carry observation.temporal_flow.{rho} (16,16,2) float32 and
-    observation.temporal_flow.{rho}_mask (16,16) float32 (1.0 = valid). Every other attribute is the dataset's."""
+    observation.temporal_flow.{rho}_mask (16,16) float32 (1.0 = valid), for each rho of ``intervals`` (default: every
+    interval of the sidecar). Every other attribute is the dataset's (``meta``, ``episodes``, what LeRobot's
+    EpisodeAwareSampler and lerobot-train read), so it stands where the LeRobotDataset stood.
 
-    def __init__(self, dataset, store: LabelStore | None = None, embodiment=None, check: bool = True):
+    The label files are memory-mapped on first use in each process: a DataLoader worker (forked or spawned) maps them
+    itself, and pickling the dataset carries no map or file handle."""
+
+    def __init__(self, dataset, store: LabelStore | None = None, embodiment=None, check: bool = True,
+                 intervals: tuple[int, ...] | None = None):
         self.dataset = dataset
         root = Path(dataset.root)
         self.store = store or find_label_store(root)
@@ -42,44 +50,69 @@ class FlowLabelDataset(torch.utils.data.Dataset):
 
                 emb = embodiment if isinstance(embodiment, Embodiment) else load_embodiment(embodiment)
                 ehash = emb.hash()
-            self.store.check_fresh(root, ehash)
+            self.store.check_fresh(root, ehash)  # refuses labels of another dataset, or of this one before it changed
+        self.intervals = self.store.intervals if intervals is None else tuple(intervals)
+        missing = [rho for rho in self.intervals if rho not in self.store.intervals]
+        if missing:
+            raise ValueError(f"{self.store.dir}: labels for intervals {self.store.intervals}, the policy needs {missing}")
         n = getattr(dataset.meta, "total_frames", None)
         if n is not None and n != self.store.num_frames:
             raise StaleLabelsError(f"{self.store.dir}: labels for {self.store.num_frames} frames, dataset has {n}")
-        self.intervals = self.store.intervals
         self.label_features = flow_label_features(self.intervals)
-        self._arrays = None  # opened lazily: each DataLoader worker maps the files itself
+        self._arrays = None  # mapped lazily, in the process that reads (see labels)
+        self._arrays_pid = None
 
     def __getstate__(self):
         state = self.__dict__.copy()
-        state["_arrays"] = None
+        state["_arrays"] = state["_arrays_pid"] = None
         return state
 
     def __getattr__(self, name):
-        if name.startswith("__") or name in ("dataset", "_arrays", "store"):
+        if name.startswith("__") or name in ("dataset", "store", "_arrays", "_arrays_pid"):
             raise AttributeError(name)
         return getattr(self.dataset, name)
 
     def __len__(self):
         return len(self.dataset)
 
+    def _label_arrays(self) -> dict[str, np.ndarray]:
+        # A forked worker inherits the parent's attributes, a spawned one unpickles them without the maps: either
+        # way a process maps the files once, itself.
+        if self._arrays is None or self._arrays_pid != os.getpid():
+            self._arrays, self._arrays_pid = self.store.arrays(mmap=True), os.getpid()
+        return self._arrays
+
     def labels(self, index: int) -> dict[str, torch.Tensor]:
-        if self._arrays is None:
-            self._arrays = self.store.arrays(mmap=True)
-        a = self._arrays
+        """The labels of the frame whose global `index` is ``index``."""
+        a = self._label_arrays()
         out = {}
         for r in self.intervals:
             out[flow_key(r)] = torch.from_numpy(np.array(a[f"flow_{r}"][index], dtype=np.float32))
             out[flow_mask_key(r)] = torch.from_numpy(a[f"mask_{r}"][index].astype(np.float32))
         return out
 
-    def __getitem__(self, idx):
-        item = self.dataset[idx]
+    def join(self, item: dict) -> dict:
+        """``item`` (a dataset item) with the labels of its own frame, looked up by its global `index`."""
+        if "index" not in item:
+            raise KeyError(f"flow labels are looked up by the item's global 'index', which {self.dataset!r}'s items "
+                           f"lack (keys: {sorted(item)})")
         item.update(self.labels(int(item["index"])))
         return item
 
+    def __getitem__(self, idx):
+        return self.join(self.dataset[idx])
+
     def __repr__(self):
-        return f"FlowLabelDataset(intervals={self.intervals}, dataset={self.dataset!r})"
+        return f"{type(self).__name__}(intervals={self.intervals}, dataset={self.dataset!r})"
+
+
+class FlowLabelIterableDataset(FlowLabelDataset, torch.utils.data.IterableDataset):
+    """FlowLabelDataset of an iterable dataset (LeRobot's StreamingLeRobotDataset): each item it yields carries its
+    frame's labels. The wrapped dataset still shards itself per DataLoader worker (its own __iter__ runs there)."""
+
+    def __iter__(self):
+        for item in self.dataset:
+            yield self.join(item)
 
 
 def attach_flow_labels(dataset, embodiment=None) -> FlowLabelDataset:

@@ -1,3 +1,4 @@
+import os
 import pickle
 
 import numpy as np
@@ -91,3 +92,71 @@ def test_materialize_with_add_features(labelled_reference, tmp_path):
     ref = attach_flow_labels(load_dataset(labelled_reference[0]))[45]
     assert torch.equal(item[flow_key(8)], ref[flow_key(8)])
     assert torch.equal(item[flow_mask_key(15)], ref[flow_mask_key(15)])
+
+
+def test_only_the_asked_intervals_join_and_a_missing_one_is_refused(labelled_reference):
+    base = load_dataset(labelled_reference[0])
+    item = FlowLabelDataset(base, intervals=(8,))[45]
+    assert flow_key(8) in item and flow_mask_key(8) in item and flow_key(15) not in item
+    with pytest.raises(ValueError, match=r"temporal_flow: labels for intervals \(8, 15\), the policy needs \[4\]"):
+        FlowLabelDataset(base, intervals=(8, 4))
+
+
+class _Probe(FlowLabelDataset):
+    """Each item also says which process read it and which process mapped the label files it was read from."""
+
+    def __getitem__(self, idx):
+        item = super().__getitem__(idx)
+        item["pid"], item["mapped_in"] = torch.tensor(os.getpid()), torch.tensor(self._arrays_pid)
+        return item
+
+
+@pytest.mark.parametrize("num_workers", [0, 2])
+def test_dataloader_workers_join_the_sidecar_rows_of_their_frames(labelled_reference, num_workers):
+    """The labels a DataLoader batch carries are the sidecar's rows at the batch's global indices, value for value,
+    with and without worker processes; each worker maps the files itself (here after the parent mapped them: a forked
+    worker inherits the parent's map and must not read through it), and the dataset pickles without them."""
+    root, _ = labelled_reference
+    ds = _Probe(load_dataset(root))
+    ds[0]  # the parent maps the files
+    assert ds._arrays is not None and ds._arrays_pid == os.getpid()
+    clone = pickle.loads(pickle.dumps(ds))  # what a spawned worker gets (lerobot-train's default context)
+    assert clone._arrays is None and clone._arrays_pid is None
+    assert len(pickle.dumps(ds)) < 100_000  # no label array travels (flow_15 alone is 78 x 16 x 16 x 2 x 4 bytes)
+    indices = [5, 19, 30, 37, 44, 52, 60, 77]
+    loader = torch.utils.data.DataLoader(ds, batch_size=2, sampler=indices, num_workers=num_workers,
+                                         multiprocessing_context="fork" if num_workers else None)
+    arrays = LabelStore.open(root).arrays()
+    seen, pids = [], set()
+    for batch in loader:
+        idx = batch["index"].numpy()
+        seen += idx.tolist()
+        for r in (8, 15):
+            assert np.array_equal(batch[flow_key(r)].numpy(), arrays[f"flow_{r}"][idx])
+            assert np.array_equal(batch[flow_mask_key(r)].numpy(), arrays[f"mask_{r}"][idx].astype(np.float32))
+        assert torch.equal(batch["pid"], batch["mapped_in"])
+        pids |= set(batch["pid"].tolist())
+    assert seen == indices
+    assert pids == {os.getpid()} if num_workers == 0 else (len(pids) == 2 and os.getpid() not in pids)
+
+
+def test_an_iterable_dataset_gets_the_labels_of_each_item_it_yields(labelled_reference):
+    """As LeRobot's StreamingLeRobotDataset would be wrapped (a stand-in here: an iterable over the dataset's items)."""
+    from lerobot_temporalflow.data import FlowLabelIterableDataset
+
+    base = load_dataset(labelled_reference[0])
+
+    class Stream(torch.utils.data.IterableDataset):
+        root, meta = base.root, base.meta
+
+        def __iter__(self):
+            return (base[i] for i in (3, 40, 41))
+
+    ds = FlowLabelIterableDataset(Stream(), intervals=(15,))
+    assert isinstance(ds, torch.utils.data.IterableDataset)
+    arrays = LabelStore.open(labelled_reference[0]).arrays()
+    items = list(torch.utils.data.DataLoader(ds, batch_size=None))
+    assert [int(i["index"]) for i in items] == [3, 40, 41]
+    for i in items:
+        assert torch.equal(i[flow_key(15)], torch.from_numpy(np.array(arrays["flow_15"][int(i["index"])])))
+        assert flow_key(8) not in i
