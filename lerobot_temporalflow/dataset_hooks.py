@@ -1,7 +1,7 @@
 """How a temporalflow config shapes the training dataset in LeRobot 0.7.
 
-Two hooks on ``lerobot.datasets.factory`` (both called through that module's globals by ``make_dataset`` and
-``make_train_eval_datasets``, which ``lerobot-train`` uses):
+Three hooks on ``lerobot.datasets.factory`` (``resolve_delta_timestamps`` and ``make_dataset`` are called through that
+module's globals by ``make_dataset`` and ``make_train_eval_datasets``; ``lerobot-train`` calls the latter):
 
 - ``resolve_delta_timestamps``: in LeRobot's own, 0.7's per-modality ``image_observation_delta_indices`` apply to
   *every* image key, so they cannot say "the history camera only at [-15, -8, 0]": every camera would decode three
@@ -13,7 +13,13 @@ Two hooks on ``lerobot.datasets.factory`` (both called through that module's glo
   every one of its tasks, with pi0.5's longest state string, must fit ``tokenizer_max_length``
   (``tokenization.check_prompt_budget``): LeRobot's tokenizer would cut the state out of the prompt silently; and
   every task's characters must be in the tokenizer's vocabulary (``tokenization.check_task_vocabulary``), or they
-  become <unk>.
+  become <unk>. With a flow term (``trains_flow``: queries and lambda > 0) the flow labels join the dataset's items
+  (``data.training_labels.join_training_labels``: copied label columns are checked, a label sidecar is read by
+  frame index in the DataLoader workers), so the policy finds them in the batch; labels of another camera, of
+  another dataset or missing are refused here, before the policy is built. lambda = 0 asks for no labels, and
+  lerobot-eval and serving make no dataset.
+- ``make_train_eval_datasets``: with ``--dataset.eval_split`` > 0 LeRobot builds the train and eval splits as new
+  LeRobotDatasets (not through ``make_dataset``); the labels join both, as they joined the full dataset.
 
 Other configs pass through untouched. Installed once, when the plugin is imported.
 """
@@ -22,6 +28,7 @@ from __future__ import annotations
 
 import functools
 import json
+import sys
 
 import lerobot.datasets as lerobot_datasets
 import lerobot.datasets.factory as dataset_factory
@@ -116,11 +123,22 @@ def check_dataset_prompts(policy_cfg, ds_meta, rename_map: dict[str, str] | None
     check_prompt_budget(policy_cfg, tasks, state_dim, f"dataset {ds_meta.repo_id} ({ds_meta.root})")
 
 
+def join_labels(cfg, dataset):
+    """The dataset lerobot-train will train ``cfg`` (a TrainPipelineConfig) on: with its flow labels when the policy
+    trains a flow term, else as it is."""
+    if not cfg.policy.trains_flow:
+        return dataset
+    from .data.training_labels import join_training_labels
+
+    return join_training_labels(dataset, cfg.policy, cfg.rename_map)
+
+
 def install() -> None:
     if getattr(dataset_factory, "_temporalflow_hooks", False):
         return
     original_resolve = dataset_factory.resolve_delta_timestamps
     original_make_dataset = dataset_factory.make_dataset
+    original_train_eval = dataset_factory.make_train_eval_datasets
 
     @functools.wraps(original_resolve)
     def resolve_delta_timestamps(cfg, ds_meta, rename_map=None):
@@ -135,11 +153,25 @@ def install() -> None:
         check_image_transforms(cfg)
         dataset = original_make_dataset(cfg)
         check_dataset_prompts(cfg.policy, dataset.meta, cfg.rename_map)
-        return dataset
+        return join_labels(cfg, dataset)
+
+    @functools.wraps(original_train_eval)
+    def make_train_eval_datasets(cfg):
+        train, evaluation = original_train_eval(cfg)  # its make_dataset is the hook above
+        if not _is_temporalflow(getattr(cfg, "policy", None)) or cfg.dataset.eval_split == 0.0:
+            return train, evaluation  # no split: `train` is make_dataset's, labels joined
+        return join_labels(cfg, train), (None if evaluation is None else join_labels(cfg, evaluation))
 
     dataset_factory.resolve_delta_timestamps = resolve_delta_timestamps
     dataset_factory.make_dataset = make_dataset
-    # The package re-exports both names; user scripts that import them from `lerobot.datasets` get the same rules.
+    dataset_factory.make_train_eval_datasets = make_train_eval_datasets
+    # The package re-exports the names; user scripts that import them from `lerobot.datasets` get the same rules.
     lerobot_datasets.resolve_delta_timestamps = resolve_delta_timestamps
     lerobot_datasets.make_dataset = make_dataset
+    lerobot_datasets.make_train_eval_datasets = make_train_eval_datasets
+    # lerobot-train imports make_train_eval_datasets by name (`from lerobot.datasets import ...`) before LeRobot's
+    # parser registers the plugin, so its own binding is replaced too (as eval_hooks does for lerobot_eval).
+    train_script = sys.modules.get("lerobot.scripts.lerobot_train")
+    if train_script is not None:
+        train_script.make_train_eval_datasets = make_train_eval_datasets
     dataset_factory._temporalflow_hooks = True
