@@ -10,7 +10,13 @@ scored strokes (right, left, ...), ``STROKE_FRAMES`` frames each, on a
 cosine profile (zero speed at the ends, no saturation). Every pan angle strictly between the ends is passed going
 right and going left, so those frames show the same image and the same ``observation.state`` (joint positions only,
 what LeRobot's real SO-101 follower reports) while their action chunks go opposite ways. The direction is in the
-robot's motion over the last 8 and 15 frames, which the flow labels see; nothing else in the scene moves.
+robot's motion over the last 8 and 15 frames, which the flow labels see; nothing else in the scene moves, unless
+the distractor variant is asked for (``distractor=``, ``--env.distractor=``): then a spinner behind the arm in the
+head camera turns with the pan ("correlated", for training), against it ("anticorrelated", the test of a shortcut)
+or on its own ("independent"). It is drawn into the rendered scene only, so the robot model, the simulator's robot
+masks and the flow labels never see it, and its angle is a function of the pan and a per-episode draw, so twin frames
+stay equal to the bit (see DISTRACTORS). ``python -m lerobot_temporalflow.sim.so101_sweep motion`` measures its image
+motion against the robot's.
 
 The env is kinematic: an action is the six joint targets (radians, JOINT_NAMES order, LeRobot's SO-101 action
 layout), and the arm reaches them within one tick up to ``MAX_JOINT_STEP`` per joint, so a pose is exactly the
@@ -76,6 +82,48 @@ RECORDING_META = "meta/so101_sweep_recording.json"
 ACTION_NAMES = [f"{j}.pos" for j in JOINT_NAMES]
 STATE_NAMES = [f"{j}.pos" for j in JOINT_NAMES]
 
+# The distractor variant (issue 32, regime 3): a spinner in the head camera that is not the robot. A white disk facing
+# the camera, behind the arm in the upper part of the view, with a black hand and a red tip; drawn into the rendered
+# scene only (mjv_initGeom after update_scene, as so101_env's goal disc): no body, no geom id, so the robot model,
+# its segmentation and the flow labels never see it. Its angle is a function of the frame:
+#   correlated      theta = theta0 + SPINNER_GAIN * pan  (it turns one way exactly when the arm pans that way)
+#   anticorrelated  theta = theta0 - SPINNER_GAIN * pan  (the same single-frame distribution, the motion cue flipped)
+#   independent     theta = theta0 + SPINNER_GAIN * its own cosine sweep of period SPINNER_OWN_PERIOD frames
+# theta0 uniform on the circle per episode (drawn after the posture: the arm's trajectory of a seed is the same with
+# and without it). The angle is quantised to SPINNER_STEPS steps of the circle, theta0 uniform on them: twin frames
+# (same pan) keep the same angle bit for bit, and for every state the angle's distribution is uniform on the
+# SPINNER_STEPS steps in both correlated and anticorrelated episodes (a shift of a uniform draw on a cycle), so one
+# frame says nothing about the direction either way and the single-frame bound is unchanged.
+DISTRACTORS = ("correlated", "anticorrelated", "independent")
+SPINNER_GAIN = 3.4  # rad of spinner per rad of pan: 8 frames of the stroke turn it < 2.8 rad < pi (the sense of
+# its turn from t-8 to t, and from t-15 to t-8, stays readable; t-15 to t can pass pi)
+SPINNER_STEPS = 3600  # angle quantisation (0.1 degree)
+SPINNER_CENTER_M = (-0.62, 0.0, 0.24)  # world metres: ~1.4 m from the camera, at the top of the view, behind the arm
+SPINNER_RADIUS_M = 0.2
+SPINNER_HAND = (0.3, 0.9)  # the hand runs between these fractions of the radius; the red tip at its end
+SPINNER_OWN_PERIOD = 54  # frames of the independent spinner's sweep (the arm's is 2 * STROKE_FRAMES)
+SPINNER_RGBA = {"disk": (0.95, 0.95, 0.95, 1.0), "hand": (0.03, 0.03, 0.03, 1.0), "tip": (0.9, 0.1, 0.1, 1.0)}
+
+
+def check_distractor(distractor: str | None) -> str | None:
+    """The distractor setting, normalised: None (or "") for none, else one of DISTRACTORS; anything else refused."""
+    if distractor is None or distractor == "":
+        return None
+    if distractor not in DISTRACTORS:
+        raise ValueError(f"distractor={distractor!r}: expected '' (none) or one of {', '.join(map(repr, DISTRACTORS))}")
+    return distractor
+
+
+def spinner_steps(distractor: str | None, phase: int, pan: float, t: int = 0, own_phase: float = 0.0) -> int:
+    """The spinner's angle in SPINNER_STEPS units (0 .. SPINNER_STEPS - 1) at pan angle ``pan`` (frame ``t`` for the
+    independent one) of an episode whose draw is ``phase`` (theta0 in steps) and ``own_phase`` (frames)."""
+    unit = 2 * np.pi / SPINNER_STEPS
+    if distractor == "independent":
+        own = -PAN_END * np.cos(2 * np.pi * (t + own_phase) / SPINNER_OWN_PERIOD)
+        return int((phase + int(np.round(SPINNER_GAIN * own / unit))) % SPINNER_STEPS)
+    sign = {"correlated": 1, "anticorrelated": -1}[distractor]
+    return int((phase + sign * int(np.round(SPINNER_GAIN * pan / unit))) % SPINNER_STEPS)
+
 
 # ----------------------------------------------------------------------------------------------- the script
 def pan_profile(stroke_frames: int = STROKE_FRAMES) -> np.ndarray:
@@ -110,7 +158,7 @@ class SO101SweepEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": FPS}
 
     def __init__(self, observation_height: int = IMAGE_SIZE, observation_width: int = IMAGE_SIZE,
-                 render_mode: str = "rgb_array", rollout_log: str | None = None):
+                 render_mode: str = "rgb_array", rollout_log: str | None = None, distractor: str | None = None):
         import mujoco
 
         from lerobot_temporalflow.sim.so101_env import render_twin_model
@@ -135,6 +183,9 @@ class SO101SweepEnv(gym.Env):
         self.q = np.zeros(len(JOINT_NAMES))
         self.posture = np.zeros(len(JOINT_NAMES) - 1)
         self.ends_reached = 0
+        self.distractor = check_distractor(distractor)
+        self.spinner_phase, self.spinner_own_phase, self.t = 0, 0.0, 0
+        self._spinner_frame = self._camera_axes()
         # rollout_log: a JSON-lines file each finished episode is appended to (per step: the pan before the step, the
         # commanded pan, the end to reach next), read by replan_directions; written at the next reset and at close.
         self.rollout_log = Path(rollout_log) if rollout_log else None
@@ -144,12 +195,20 @@ class SO101SweepEnv(gym.Env):
     def reset(self, seed=None, options=None):
         super().reset(seed=seed)
         self.posture = self.np_random.uniform(POSTURE_LOW, POSTURE_HIGH)
+        # the spinner's draws come after the posture's: a seed's arm trajectory is the same with and without it;
+        # options={"spinner_phase": k} sets theta0 (tests of the single-frame argument)
+        self.spinner_phase = int(self.np_random.integers(SPINNER_STEPS))
+        self.spinner_own_phase = float(self.np_random.uniform(0, SPINNER_OWN_PERIOD))
+        if options and "spinner_phase" in options:
+            self.spinner_phase = int(options["spinner_phase"]) % SPINNER_STEPS
         self.q = np.concatenate([[START_PAN], self.posture])
         self.ends_reached = 0
+        self.t = 0
         self._flush_trace()
         if self.rollout_log is not None:
             self._trace = {"seed": None if seed is None else int(seed), "posture": self.posture.tolist(), "pan": [],
-                           "target_pan": [], "next_end": [], "success": False}
+                           "target_pan": [], "next_end": [], "success": False, "distractor": self.distractor or "",
+                           "spinner_phase": self.spinner_phase}
         return self._observation(), {"is_success": False, "ends_reached": 0}
 
     def _flush_trace(self):
@@ -170,6 +229,7 @@ class SO101SweepEnv(gym.Env):
         reached = np.where(np.abs(move) <= MAX_JOINT_STEP, target, self.q + np.clip(move, -MAX_JOINT_STEP,
                                                                                     MAX_JOINT_STEP))
         self.q = np.clip(reached, self.joint_low.astype(np.float64), self.joint_high.astype(np.float64))
+        self.t += 1
         if abs(self.q[0] - self.next_end()) <= END_TOLERANCE:
             self.ends_reached += 1
         success = self.ends_reached >= TOTAL_STROKES
@@ -196,7 +256,53 @@ class SO101SweepEnv(gym.Env):
         mujoco.mj_camlight(self.model, self.data)
         self._renderer.update_scene(self.data, camera=CAMERA)
         self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False  # as so101_env's twin render
+        if self.distractor is not None:
+            self._add_spinner(self._renderer.scene, self.spinner_angle())
         return self._renderer.render()
+
+    # ---------------------------------------------------------------------------------------------- the spinner
+    def _camera_axes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(right, up, toward the camera) unit vectors of the front camera in world coordinates (it is fixed)."""
+        import mujoco
+
+        d = mujoco.MjData(self.model)
+        mujoco.mj_kinematics(self.model, d)
+        mujoco.mj_camlight(self.model, d)
+        R = d.cam(CAMERA).xmat.reshape(3, 3)  # columns: camera x (right), y (up), z (backward)
+        return R[:, 0].copy(), R[:, 1].copy(), R[:, 2].copy()
+
+    def spinner_angle(self) -> float:
+        """The spinner's angle (radians, counter-clockwise as the camera sees it) in the current frame."""
+        k = spinner_steps(self.distractor, self.spinner_phase, float(self.q[0]), self.t, self.spinner_own_phase)
+        return 2 * np.pi * k / SPINNER_STEPS
+
+    def spinner_points(self, angle: float, n: int = 24) -> np.ndarray:
+        """(n + 1, 3) world points along the spinner's hand (SPINNER_HAND) at ``angle``: what image_motion tracks."""
+        right, up, toward = self._spinner_frame
+        u = np.cos(angle) * right + np.sin(angle) * up
+        r = np.linspace(SPINNER_HAND[0], SPINNER_HAND[1], n + 1)[:, None] * SPINNER_RADIUS_M
+        return np.asarray(SPINNER_CENTER_M)[None] + r * u[None] + 0.008 * toward[None]
+
+    def _add_spinner(self, scene, angle: float) -> None:
+        import mujoco
+
+        if scene.ngeom + 3 > scene.maxgeom:
+            raise RuntimeError("MuJoCo scene is full; cannot draw the spinner")
+        right, up, toward = self._spinner_frame
+        u = np.cos(angle) * right + np.sin(angle) * up  # the hand's direction, in the disk's plane
+        v = np.cross(toward, u)
+        c = np.asarray(SPINNER_CENTER_M)
+        R = SPINNER_RADIUS_M
+        (h0, h1), mid = SPINNER_HAND, sum(SPINNER_HAND) / 2
+        rot = np.stack([u, v, toward], axis=1).reshape(-1)  # a geom's local z along the disk's axis
+        for name, kind, size, pos in (
+            ("disk", mujoco.mjtGeom.mjGEOM_CYLINDER, (R, 0.004, 0.0), c),
+            ("hand", mujoco.mjtGeom.mjGEOM_BOX, ((h1 - h0) / 2 * R, 0.12 * R, 0.002), c + mid * R * u + 0.006 * toward),
+            ("tip", mujoco.mjtGeom.mjGEOM_CYLINDER, (0.14 * R, 0.002, 0.0), c + h1 * R * u + 0.009 * toward),
+        ):
+            mujoco.mjv_initGeom(scene.geoms[scene.ngeom], kind, np.asarray(size, float), np.asarray(pos, float), rot,
+                                np.asarray(SPINNER_RGBA[name], np.float32))
+            scene.ngeom += 1
 
     def close(self):
         self._flush_trace()
@@ -221,6 +327,9 @@ class SO101SweepEnvConfig(EnvConfig):
     observation_width: int = IMAGE_SIZE
     # a JSON-lines file every finished episode's pan trace is appended to (replan_directions reads it); "" for none
     rollout_log: str = ""
+    # the spinner in the head camera (DISTRACTORS): "" none, "correlated" (as the distractor training data),
+    # "anticorrelated" (the motion cue flipped), "independent"
+    distractor: str = ""
     features: dict[str, PolicyFeature] = field(
         default_factory=lambda: {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(len(JOINT_NAMES),)),
@@ -237,6 +346,7 @@ class SO101SweepEnvConfig(EnvConfig):
             raise ValueError(
                 f"observation_height/width must be positive, got {self.observation_height}x{self.observation_width}"
             )
+        check_distractor(self.distractor)
         if self.episode_length < TOTAL_STROKES * STROKE_FRAMES:
             raise ValueError(f"episode_length={self.episode_length}: the sweep needs {TOTAL_STROKES * STROKE_FRAMES} "
                              "steps at the demonstrations' speed")
@@ -258,7 +368,118 @@ class SO101SweepEnvConfig(EnvConfig):
                   "max_episode_steps": self.episode_length}
         if self.rollout_log:
             kwargs["rollout_log"] = self.rollout_log
+        if self.distractor:
+            kwargs["distractor"] = self.distractor
         return kwargs
+
+
+def project(env: SO101SweepEnv, points: np.ndarray) -> np.ndarray:
+    """(N, 2) pixel (x right, y down) of world points (N, 3) in the env's front camera at its image size."""
+    import mujoco
+
+    d = mujoco.MjData(env.model)
+    mujoco.mj_kinematics(env.model, d)
+    mujoco.mj_camlight(env.model, d)
+    R, c = d.cam(CAMERA).xmat.reshape(3, 3), d.cam(CAMERA).xpos
+    p = (np.asarray(points) - c) @ R  # camera frame: x right, y up, z backward
+    f = 0.5 * env.height / np.tan(np.deg2rad(float(env.model.cam(CAMERA).fovy[0])) / 2)
+    return np.stack([env.width / 2 + f * p[:, 0] / -p[:, 2], env.height / 2 - f * p[:, 1] / -p[:, 2]], axis=1)
+
+
+def robot_points(env: SO101SweepEnv, q: np.ndarray, moving_only: bool = False) -> np.ndarray:
+    """(V, 3) world positions of every vertex of the robot's visual meshes (the render model's) at joints ``q``;
+    ``moving_only``: without the base, which no joint moves."""
+    import mujoco
+
+    from lerobot_temporalflow.sim.so101_env import ROBOT_VISUAL_GROUP
+
+    m = env.model
+    d = mujoco.MjData(m)
+    d.qpos[env._qpos_adr] = q
+    mujoco.mj_kinematics(m, d)
+    out = []
+    for g in range(m.ngeom):
+        if m.geom_group[g] != ROBOT_VISUAL_GROUP or m.geom_type[g] != mujoco.mjtGeom.mjGEOM_MESH:
+            continue
+        if moving_only and m.body(m.geom_bodyid[g]).name == "base":
+            continue
+        mesh = m.geom_dataid[g]
+        v = m.mesh_vert[m.mesh_vertadr[mesh]: m.mesh_vertadr[mesh] + m.mesh_vertnum[mesh]]
+        out.append(d.geom_xpos[g] + v @ d.geom_xmat[g].reshape(3, 3).T)
+    return np.concatenate(out)
+
+
+def image_motion(seed: int = 0, distractor: str = "correlated", image_size: int = IMAGE_SIZE) -> dict:
+    """How far the robot and the spinner move in the head camera, frame to frame, along the demonstration of
+    reset(seed), in pixels of the recording's size (per frame pair t -> t + 1, averaged over the episode):
+
+    - ``robot_px_per_frame``: mean displacement over the vertices of the robot's moving links (its visual meshes but
+      the base, which no joint moves; occluded vertices too); ``robot_all_px_per_frame`` with the base's;
+      ``robot_p90_px_per_frame``: the moving links' 90th percentile (the gripper's end);
+    - ``spinner_px_per_frame``: mean displacement over points along the spinner's hand (SPINNER_HAND);
+    - ``ratio``: spinner / robot (moving links);
+    - ``spinner_sense``: per frame pair the sign of the hand's image rotation (counter-clockwise +) times the sign of
+      the pan's velocity: +1 throughout when correlated, -1 when anticorrelated (0 where the pan rests)."""
+    env = SO101SweepEnv(image_size, image_size, distractor=distractor)
+    try:
+        env.reset(seed=int(seed))
+        joints = scripted_joints(env.posture)
+        robot, robot_all, p90, spin, sense = [], [], [], [], []
+        prev = None
+        for t in range(len(joints)):
+            env.q, env.t = joints[t].copy(), t
+            angle = env.spinner_angle()
+            now = (project(env, robot_points(env, joints[t], moving_only=True)),
+                   project(env, robot_points(env, joints[t])), project(env, env.spinner_points(angle)), angle)
+            if prev is not None:
+                dr = np.linalg.norm(now[0] - prev[0], axis=1)
+                robot.append(dr.mean())
+                p90.append(np.percentile(dr, 90))
+                robot_all.append(np.linalg.norm(now[1] - prev[1], axis=1).mean())
+                spin.append(np.linalg.norm(now[2] - prev[2], axis=1).mean())
+                turn = np.angle(np.exp(1j * (now[3] - prev[3])))  # wrapped to (-pi, pi]
+                sense.append(int(np.sign(turn) * np.sign(joints[t, 0] - joints[t - 1, 0])))
+            prev = now
+    finally:
+        env.close()
+    return {"robot_px_per_frame": float(np.mean(robot)), "robot_all_px_per_frame": float(np.mean(robot_all)),
+            "robot_p90_px_per_frame": float(np.mean(p90)), "spinner_px_per_frame": float(np.mean(spin)),
+            "ratio": float(np.mean(spin) / np.mean(robot)), "spinner_sense": sense, "image_size": image_size,
+            "distractor": distractor, "gain": SPINNER_GAIN}
+
+
+def distractor_picture(out_png, seed: int = 0, t: int = 30) -> Path:
+    """The head camera's frames t-15, t-8 and t of the demonstration of reset(seed), the spinner correlated (top)
+    and anticorrelated (bottom): the arm moves the same way in both, the spinner's hand turns opposite ways."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 3, figsize=(9, 6.4))
+    for r, distractor in enumerate(("correlated", "anticorrelated")):
+        env = SO101SweepEnv(distractor=distractor)
+        try:
+            env.reset(seed=int(seed))
+            joints = scripted_joints(env.posture)
+            for c, dt in enumerate((15, 8, 0)):
+                env.q, env.t = joints[t - dt].copy(), t - dt
+                axes[r, c].imshow(env.render(), interpolation="nearest")
+                _, _, direction = pose_index(t - dt)
+                axes[r, c].set_title(f"{distractor}, t-{dt}" if dt else
+                                     f"{distractor}, t (pan going {'right' if direction > 0 else 'left'})",
+                                     fontsize=9)
+                axes[r, c].axis("off")
+        finally:
+            env.close()
+    fig.suptitle(f"SO-101 sweep with the spinner ({IMAGE_SIZE} px head camera, gain {SPINNER_GAIN} rad per rad of "
+                 "pan)", fontsize=10)
+    fig.tight_layout()
+    out_png = Path(out_png)
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=80)
+    plt.close(fig)
+    return out_png
 
 
 # ----------------------------------------------------------------------------------------------- recording
@@ -320,11 +541,14 @@ def scripted_episode(env: SO101SweepEnv, seed: int) -> list[dict]:
 
 
 def record_sweep_dataset(root, num_episodes: int, seed: int = 0, *, image_size: int = IMAGE_SIZE,
-                         overwrite: bool = False, progress: bool = True) -> SweepRecording:
+                         overwrite: bool = False, progress: bool = True,
+                         distractor: str | None = None) -> SweepRecording:
     """Record ``num_episodes`` scripted sweeps into a new LeRobotDataset v3 at ``root`` (written to a sibling temp
     dir and renamed: ``root`` is absent or complete). Episode i resets with the i-th draw of
     ``np.random.default_rng(seed)``; the embodiment for this image size and the simulator's robot masks (for
-    lerobot-temporalflow-check) travel with the data."""
+    lerobot-temporalflow-check) travel with the data. ``distractor``: the spinner's setting (DISTRACTORS; None for
+    none), kept in RECORDING_META; the joint trajectories, the labels' inputs and the robot masks of a seed are the
+    same whatever it is."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm.auto import tqdm
 
@@ -334,6 +558,7 @@ def record_sweep_dataset(root, num_episodes: int, seed: int = 0, *, image_size: 
     from lerobot_temporalflow.sim.so101_env import RobotSegmenter, reference_scene_model
     from lerobot_temporalflow.video_backend import choose_video_backend
 
+    distractor = check_distractor(distractor)
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
     root = Path(root).expanduser().resolve()
@@ -341,7 +566,7 @@ def record_sweep_dataset(root, num_episodes: int, seed: int = 0, *, image_size: 
     t0 = time.perf_counter()
     frames_total = ambiguous = 0
     with atomic_directory(root, overwrite) as tmp:
-        env = SO101SweepEnv(image_size, image_size)
+        env = SO101SweepEnv(image_size, image_size, distractor=distractor)
         segment = RobotSegmenter(reference_scene_model(), image_size)
         try:
             ds = LeRobotDataset.create(repo_id=f"local/{root.name}", fps=FPS, root=tmp, robot_type="so101",
@@ -365,7 +590,9 @@ def record_sweep_dataset(root, num_episodes: int, seed: int = 0, *, image_size: 
         meta = {"report": asdict(report),
                 "env": {"gym_id": GYM_ID, "env_type": ENV_TYPE, "fps": FPS, "image_size": image_size, "task": TASK,
                         "stroke_frames": STROKE_FRAMES, "n_strokes": N_STROKES, "pre_roll_strokes": PRE_ROLL_STROKES,
-                        "pan_end": PAN_END},
+                        "pan_end": PAN_END, "distractor": distractor or "",
+                        **({"spinner": {"gain": SPINNER_GAIN, "steps": SPINNER_STEPS, "center_m": SPINNER_CENTER_M,
+                                        "radius_m": SPINNER_RADIUS_M, "hand": SPINNER_HAND}} if distractor else {})},
                 "calibration": {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in calib.items()},
                 "joint_names": list(JOINT_NAMES)}
         (tmp / RECORDING_META).write_text(json.dumps(meta, indent=1))
@@ -379,13 +606,18 @@ def episode_seeds(num_episodes: int, seed: int) -> list[int]:
     return [int(s) for s in np.random.default_rng(seed).integers(0, 2**31 - 1, size=num_episodes)]
 
 
-def check_recording(root, num_episodes: int, seed: int) -> None:
-    """Refuse a recording at ``root`` that is not record_sweep_dataset(num_episodes, seed) (an experiment asked for
-    other episodes than the ones on disk), naming both."""
+def check_recording(root, num_episodes: int, seed: int, distractor: str | None = None) -> None:
+    """Refuse a recording at ``root`` that is not record_sweep_dataset(num_episodes, seed, distractor=distractor)
+    (an experiment asked for other episodes, or another spinner, than the ones on disk), naming both."""
     meta_path = Path(root) / RECORDING_META
     if not meta_path.is_file():
         raise FileNotFoundError(f"{meta_path}: not a sweep recording (no {RECORDING_META})")
-    found = json.loads(meta_path.read_text())["report"]["episode_seeds"]
+    meta = json.loads(meta_path.read_text())
+    asked, held = check_distractor(distractor) or "", meta["env"].get("distractor", "")  # older recordings: none
+    if held != asked:
+        raise ValueError(f"{meta_path}: the recording's distractor is {held or 'none'!r}, expected "
+                         f"{asked or 'none'!r}; record it again elsewhere or ask for what it holds")
+    found = meta["report"]["episode_seeds"]
     if found != episode_seeds(num_episodes, seed):
         raise ValueError(f"{meta_path}: the recording holds {len(found)} episodes (first reset seeds {found[:2]}), "
                          f"expected {num_episodes} episodes of data seed {seed} (first reset seeds "
@@ -786,6 +1018,14 @@ def main(argv=None):
     r.add_argument("--image-size", type=int, default=IMAGE_SIZE)
     r.add_argument("--overwrite", action="store_true")
     r.add_argument("--label", action="store_true", help="also compute the flow labels (label sidecar)")
+    r.add_argument("--distractor", default="", choices=["", *DISTRACTORS],
+                   help="the spinner in the head camera (default: none)")
+    m = sub.add_parser("motion", help="pixels per frame the robot and the spinner move in the head camera")
+    m.add_argument("--seeds", type=int, default=5)
+    m.add_argument("--distractor", default="correlated", choices=list(DISTRACTORS))
+    pic = sub.add_parser("picture", help="draw the head camera's frames with the spinner, correlated and anticorrelated")
+    pic.add_argument("--out", required=True, type=Path)
+    pic.add_argument("--seed", type=int, default=0)
     r.add_argument("--no-progress", action="store_true")
     b = sub.add_parser("bound", help="the single-frame bound of a recording (radians^2 per chunk element)")
     b.add_argument("--root", required=True, type=Path)
@@ -793,10 +1033,19 @@ def main(argv=None):
     a = p.parse_args(argv)
     if a.cmd == "record":
         rep = record_sweep_dataset(a.root, a.num_episodes, a.seed, image_size=a.image_size, overwrite=a.overwrite,
-                                   progress=not a.no_progress)
+                                   progress=not a.no_progress, distractor=a.distractor or None)
         print(rep)
         if a.label:
             print(label_sweep_dataset(a.root))
+    elif a.cmd == "picture":
+        print(distractor_picture(a.out, a.seed))
+    elif a.cmd == "motion":
+        runs = [image_motion(s, a.distractor) for s in episode_seeds(a.seeds, 0)]
+        keys = ("robot_px_per_frame", "robot_all_px_per_frame", "robot_p90_px_per_frame", "spinner_px_per_frame",
+                "ratio")
+        print(json.dumps({"episodes": len(runs), **{k: float(np.mean([r[k] for r in runs])) for k in keys},
+                          "ratio_min": float(min(r["ratio"] for r in runs)),
+                          "spinner_sense": sorted({v for r in runs for v in r["spinner_sense"]})}, indent=1))
     else:
         print(json.dumps(single_frame_bound(a.root, a.train_root), indent=1))
 
