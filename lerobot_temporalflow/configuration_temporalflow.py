@@ -263,12 +263,6 @@ class TemporalFlowConfig(PI05Config):
             )
         return self.history_camera
 
-    def set_dataset_feature_metadata(self, features: dict) -> None:
-        """LeRobot's make_policy calls this with the dataset's features after --rename_map, in the dataset's order
-        (rename_keys renames key by key). Kept (not serialized) so the policy can put a dataset key, such as the
-        camera the label sidecar records, into its own names."""
-        self._renamed_dataset_keys = list(features)
-
     def validate_features(self) -> None:
         # Flow labels are supervision, not inputs: keep them out of input_features, normalization and the state
         # tokenizer (make_policy classifies every non-image observation.* key as STATE, feature_utils.py).

@@ -34,7 +34,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from torch import Tensor  # noqa: E402
 
-from .constants import FLOW_GRID, POLICY_IMAGE_SIZE, flow_key  # noqa: E402
+from .constants import FLOW_GRID, POLICY_IMAGE_SIZE  # noqa: E402
 
 CONDITIONS = ("correct", "removed", "swapped", "other_episode")
 Z95 = 1.959964
@@ -182,8 +182,11 @@ def evaluate_batch(policy, batch: dict, noise: Tensor, time: Tensor) -> tuple[Te
 
 
 def load(checkpoint, dataset_root, device: str = "cpu"):
-    """(policy, preprocessor, dataset at the checkpoint's delta timestamps, the sidecar label lookup or None, and
-    whether the dataset has flow labels for the checkpoint's queries)."""
+    """(policy, preprocessor, dataset at the checkpoint's delta timestamps, the label sidecar its items read their
+    labels from (a LabelStore) or None, and whether the dataset has flow labels for the checkpoint's queries).
+
+    With labels, the dataset is training's: data.training_labels.join_training_labels checks them as the plugin's
+    make_dataset hook does (freshness, offsets, camera) and joins them to every item."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
@@ -191,8 +194,9 @@ def load(checkpoint, dataset_root, device: str = "cpu"):
 
     import lerobot_policy_temporalflow  # noqa: F401  registers the policy type
 
-    from .data.label_store import find_label_store, read_info
-    from .modeling_temporalflow import _open_label_lookup
+    from .data.attach import FlowLabelDataset
+    from .data.label_store import read_info
+    from .data.training_labels import has_flow_labels, join_training_labels
     from .video_backend import choose_video_backend
 
     checkpoint, root = Path(checkpoint), Path(dataset_root).resolve()
@@ -215,13 +219,11 @@ def load(checkpoint, dataset_root, device: str = "cpu"):
     policy = get_policy_class(cfg.type).from_pretrained(str(checkpoint), config=cfg)
     policy.eval()
     pre, _ = make_pre_post_processors(cfg, pretrained_path=str(checkpoint))
-    labels = None
-    as_features = bool(cfg.query_offsets) and all(flow_key(r) in meta.features for r in cfg.query_offsets)
-    if as_features or (cfg.query_offsets and find_label_store(root) is not None):
-        # training's checks, freshness and the labels' camera for a sidecar, the recorded camera for copied labels
-        labels = _open_label_lookup(cfg, meta)  # None for copied labels: they arrive in the batch
-    has_labels = labels is not None or as_features
-    return policy, pre, ds, labels, has_labels
+    has_labels = has_flow_labels(meta, cfg.query_offsets)
+    if has_labels:  # training's checks and join, whatever lambda the checkpoint trained with
+        ds = join_training_labels(ds, cfg)
+    store = ds.store if isinstance(ds, FlowLabelDataset) else None  # None for copied labels: plain columns
+    return policy, pre, ds, store, has_labels
 
 
 def check_dataset_features(cfg, meta, checkpoint) -> None:
@@ -251,9 +253,8 @@ def diagnose(checkpoint, dataset_root, *, out_dir=None, max_frames: int = 128, b
     for name, v in (("--max-frames", max_frames), ("--batch-size", batch_size)):
         if v < 1:
             raise ValueError(f"{name} {v}: must be >= 1")
-    policy, pre, ds, labels, has_labels = load(checkpoint, dataset_root, device)
+    policy, pre, ds, _, has_labels = load(checkpoint, dataset_root, device)  # ds's items carry the labels
     cfg = policy.config
-    policy.label_lookup = labels  # _flow_target reads label features from the batch, else this sidecar lookup
     offsets = cfg.history_frame_offsets if cfg.uses_history else (
         tuple(cfg.memory_stride * k for k in range(cfg.memory_frames - 1, 0, -1)) if cfg.uses_memory else ())
     frames = pick_frames(ds, max(offsets, default=0), max_frames)

@@ -9,7 +9,6 @@ import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 from lerobot.policies.pi05.modeling_pi05 import (
     PI05Policy,
@@ -112,11 +111,10 @@ class TemporalFlowPolicy(PI05Policy):
 
     def __init__(self, config: TemporalFlowConfig, dataset_meta=None, **kwargs):
         super().__init__(config)  # validate_features, RTC processor, model, checkpointing, device, reset()
-        self.label_lookup = None
         if dataset_meta is not None and getattr(dataset_meta, "fps", None):
             config.record_dataset_fps(dataset_meta.fps, f"dataset {getattr(dataset_meta, 'repo_id', '?')}")
-        if dataset_meta is not None and config.trains_flow:
-            self.label_lookup = _open_label_lookup(config, dataset_meta)
+        # The flow labels are not the policy's to find: they join the batch on the dataset side (the plugin's
+        # make_dataset hook, data/training_labels.py), checked there; forward reads batch[flow_key(rho)].
         if config.init_from_pi05 and not _LOADING_CHECKPOINT.get():
             self.load_pi05_backbone(config.init_from_pi05)
 
@@ -254,9 +252,9 @@ class TemporalFlowPolicy(PI05Policy):
                sample_rtc_prefix: bool = True, flow_loss: bool | None = None,
                decode_flow: bool | None = None) -> TrainingLosses:
         """The terms of L = L_action + lambda * L_temp (eq. objective) for a preprocessed batch, as tensors on the
-        model's device. Nothing is read back to the host (but the frame index, once, when the labels come from a
-        sidecar: SidecarLabels looks them up on the host), so a caller reduces, weights or logs them as it needs;
-        ``forward`` is the training caller.
+        model's device. Nothing is read back to the host, so a caller reduces, weights or logs them as it needs;
+        ``forward`` is the training caller. The flow labels are the batch's ``flow_key(rho)`` / ``flow_mask_key(rho)``
+        (joined on the dataset side); a batch without them is refused before the model runs.
 
         noise (B, chunk, max_action_dim), time (B,): the flow-matching draw; None draws from pi05's own
         distributions (PI05Pytorch.sample_noise / sample_time), as PI05Policy.forward does.
@@ -269,6 +267,8 @@ class TemporalFlowPolicy(PI05Policy):
         decode_flow = flow_loss if decode_flow is None else decode_flow
         if flow_loss and not decode_flow:
             raise ValueError("flow_loss=True scores the decoded flow: it needs decode_flow=True (or None)")
+        if flow_loss:
+            self._check_flow_labels(batch)
         images, img_masks, tokens, masks, history = self._model_inputs(batch)
         if self.config.uses_history and history is None:
             raise ValueError(
@@ -310,12 +310,8 @@ class TemporalFlowPolicy(PI05Policy):
 
         flow = {}
         if flow_loss:
-            label_batch = batch
-            if self.label_lookup is not None and "index" in batch:
-                # The sidecar is indexed on the host (SidecarLabels): one copy of the frame index serves every query.
-                label_batch = {**batch, "index": torch.as_tensor(batch["index"]).detach().cpu()}
             for rho in self.config.query_offsets:
-                target, mask = self._flow_target(label_batch, rho, history)
+                target, mask = self._flow_target(batch, rho, history)
                 loss_rho, n_valid = masked_flow_loss(flow_preds[rho], target, mask, self.config.flow_huber_delta)
                 flow[rho] = FlowLoss(loss=loss_rho, valid_patches=n_valid, patches=mask.numel())
         return TrainingLosses(
@@ -408,19 +404,27 @@ class TemporalFlowPolicy(PI05Policy):
             out[f"grad_norm_action_{name}"], out[f"grad_norm_temp_{name}"] = g_act, g_temp
         return out
 
+    def _check_flow_labels(self, batch, offsets: tuple[int, ...] | None = None) -> None:
+        """The batch carries the label and mask of every query offset (``offsets``: the config's), or one error that
+        says where they come from."""
+        offsets = self.config.query_offsets if offsets is None else offsets
+        missing = [key for rho in offsets for key in (flow_key(rho), flow_mask_key(rho)) if key not in batch]
+        if not missing:
+            return
+        raise ValueError(
+            f"the flow term (flow_loss_weight={self.config.flow_loss_weight}) scores the queries {list(offsets)} "
+            f"against flow labels, but the batch has no {missing}: the labels join the batch on the dataset side, and "
+            "this batch's dataset was not made through the plugin's hook. Train with lerobot-train, or make the "
+            "dataset with lerobot.datasets.make_dataset after `import lerobot_policy_temporalflow`, or join the "
+            "labels to a dataset built by hand with lerobot_temporalflow.data.join_training_labels(dataset, "
+            "policy.config); label the dataset first (lerobot-temporalflow-label), or train without flow "
+            "(--policy.flow_loss_weight=0)."
+        )
+
     def _flow_target(self, batch, rho: int, history: History) -> tuple[Tensor, Tensor]:
         """Label (B, 256, 2) and mask (B, 256) for interval rho; a padded source frame masks everything."""
-        if flow_key(rho) in batch:
-            target, mask = batch[flow_key(rho)], batch[flow_mask_key(rho)]
-        elif self.label_lookup is not None:
-            if "index" not in batch:
-                raise KeyError("flow labels are looked up by the batch's global 'index', which is missing")
-            target, mask = self.label_lookup(batch["index"], rho)
-        else:
-            raise ValueError(
-                f"flow_loss_weight={self.config.flow_loss_weight} but the batch has no {flow_key(rho)!r} labels. "
-                "Label the dataset (lerobot-temporalflow-label) or train without flow (--policy.flow_loss_weight=0)."
-            )
+        self._check_flow_labels(batch, (rho,))
+        target, mask = batch[flow_key(rho)], batch[flow_mask_key(rho)]
         device = history.features.device
         target = target.to(device, torch.float32).reshape(-1, FLOW_GRID * FLOW_GRID, 2)  # (B,16,16,2)->(B,256,2)
         mask = mask.to(device, torch.float32).reshape(-1, FLOW_GRID * FLOW_GRID)  # (B,16,16)->(B,256)
@@ -583,105 +587,3 @@ class TemporalFlowPolicy(PI05Policy):
             raise ValueError(f"history feature {pad.name}: expected a ({len(wire) - 1},) bool tensor, got {pad}")
         super().validate_chunk_input_features([f for f in features if f.name not in wire])
 
-
-def _open_label_lookup(config: TemporalFlowConfig, dataset_meta):
-    """Labels for training: the dataset's own label features, or the sidecar found in its root (looked up by the
-    global frame index). None of them with lambda > 0 is a start-up error, never a NaN loss later."""
-    from .data.attach import LABEL_PROVENANCE, read_label_provenance
-    from .data.label_store import StaleLabelsError, find_label_store
-
-    features = getattr(dataset_meta, "features", {}) or {}
-    root = getattr(dataset_meta, "root", None)
-    if all(flow_key(rho) in features for rho in config.query_offsets):
-        # Materialized into the dataset (materialize_flow_labels -> add_features): they arrive in the batch as plain
-        # columns. materialize_flow_labels checked the sidecar against the source dataset when it copied them and
-        # recorded their camera next to them; the camera is checked here as for a sidecar.
-        record = read_label_provenance(root) if root is not None else None
-        if record is None:
-            raise StaleLabelsError(
-                f"dataset {getattr(dataset_meta, 'repo_id', '?')} (root {root}) carries flow labels as features but "
-                f"records no camera for them ({LABEL_PROVENANCE} is missing), so training cannot check that they are "
-                f"for the history camera {config.history_camera!r}. Copy them with materialize_flow_labels, or train "
-                "on the source dataset's label sidecar"
-            )
-        _check_label_camera(record.get("camera_key"), record.get("embodiment"), f"{root}/{LABEL_PROVENANCE}", config,
-                            dataset_meta)
-        return None
-
-    store = find_label_store(root) if root is not None else None
-    if store is None:
-        raise ValueError(
-            f"flow_loss_weight={config.flow_loss_weight} with history_mode={config.history_mode!r} needs temporal-flow "
-            f"labels, but dataset {getattr(dataset_meta, 'repo_id', '?')} (root {root}) has neither "
-            f"{flow_key(config.query_offsets[0])!r} features nor a label sidecar. Run `lerobot-temporalflow-label` "
-            "on it, or set --policy.flow_loss_weight=0 (the '2Q w/o flow' ablation)."
-        )
-    # Freshness first: a sidecar copied from another dataset names that dataset's camera, and a camera hint would
-    # send the user after a camera this dataset may not have
-    labels = SidecarLabels(store, dataset_meta, config.query_offsets)
-    _check_label_camera(store.camera_key, store.embodiment_name, f"{store.dir}/manifest.json", config, dataset_meta)
-    return labels
-
-
-def _check_label_camera(labelled: str | None, embodiment: str | None, record: str, config: TemporalFlowConfig,
-                        dataset_meta) -> None:
-    """Labels describe the motion in one camera's view: refuse labels made for another camera than the policy's
-    history camera. ``record`` (a sidecar manifest or the provenance of copied labels) names the embodiment's
-    `camera.key`, a dataset key; the history camera is a policy key (after --rename_map), so the dataset key is
-    renamed as make_policy renamed the features."""
-    from .data.label_store import StaleLabelsError
-
-    camera = config.history_camera
-    if camera is None:
-        return
-    if not labelled:  # every record the labeller wrote has it; without it nothing tells the camera
-        raise StaleLabelsError(
-            f"{record} records no camera (embodiment.camera_key), so training cannot check that the labels are for "
-            f"the history camera {camera!r}; relabel with `lerobot-temporalflow-label --overwrite`"
-        )
-    dataset_keys = list(getattr(dataset_meta, "features", {}) or {})
-    renamed = getattr(config, "_renamed_dataset_keys", None) or dataset_keys  # set by make_policy (rename_map)
-    to_policy = dict(zip(dataset_keys, renamed)) if len(renamed) == len(dataset_keys) else {}
-    labelled_as = to_policy.get(labelled, labelled)
-    if labelled_as == camera:
-        return
-    camera_in_dataset = next((d for d, p in to_policy.items() if p == camera), camera)
-    if dataset_keys and labelled not in dataset_keys:
-        raise ValueError(
-            f"{record}: the flow labels were made for camera {labelled!r} (embodiment {embodiment or '?'!r}), which "
-            f"is not a key of dataset {getattr(dataset_meta, 'repo_id', '?')}: they belong to another dataset. Label "
-            f"this one's {camera_in_dataset!r} (`lerobot-temporalflow-label`)"
-        )
-
-    def was(key, ds_key):
-        return f"dataset key {ds_key!r}, renamed by --rename_map; " if ds_key != key else ""
-
-    raise ValueError(
-        f"{record}: the flow labels were made for camera {labelled_as!r} ({was(labelled_as, labelled)}embodiment "
-        f"{embodiment or '?'!r}, camera.key), but the policy's history camera is {camera!r} "
-        f"({was(camera, camera_in_dataset)}--policy.history_camera; unset, the first camera). Train with "
-        f"--policy.history_camera={labelled_as}, or label {camera_in_dataset!r} (an embodiment with that camera.key, "
-        f"--overwrite)."
-    )
-
-
-class SidecarLabels:
-    """Flow labels of a batch looked up by its global frame `index` in the memory-mapped sidecar (no dataset copy)."""
-
-    def __init__(self, store, dataset_meta, intervals: tuple[int, ...]):
-        store.check_fresh(dataset_meta.root)  # refuses labels of another dataset state
-        missing = [rho for rho in intervals if rho not in store.intervals]
-        if missing:
-            raise ValueError(f"{store.dir}: labels for intervals {store.intervals}, the policy needs {missing}")
-        if store.num_frames != dataset_meta.total_frames:
-            raise ValueError(f"{store.dir}: labels for {store.num_frames} frames, dataset has {dataset_meta.total_frames}")
-        self.store = store
-        self._arrays = None  # mapped lazily, after any fork
-
-    def __call__(self, index: Tensor, rho: int) -> tuple[Tensor, Tensor]:
-        if self._arrays is None:
-            self._arrays = self.store.arrays(mmap=True)
-        idx = index.detach().cpu().long().numpy()
-        flow = torch.from_numpy(np.asarray(self._arrays[f"flow_{rho}"][idx], dtype=np.float32))  # (B, 16, 16, 2)
-        mask = torch.from_numpy(np.asarray(self._arrays[f"mask_{rho}"][idx], dtype=np.float32))  # (B, 16, 16)
-        return flow, mask

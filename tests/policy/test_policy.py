@@ -86,10 +86,24 @@ def test_history_batch_without_is_pad_and_a_wrong_action_is_pad_are_errors(polic
         policy.forward(wrong)
 
 
-def test_flow_loss_without_labels_is_a_startup_error(tmp_path):
+def test_a_training_batch_without_labels_is_refused_saying_where_they_come_from(tmp_path, monkeypatch):
+    """lambda > 0: the labels join the batch on the dataset side (make_dataset's hook); a batch of a dataset made
+    another way is refused before the model runs, in one error that says how to get them (the dataset itself is
+    refused when it is made: tests/policy/test_sidecar_training.py)."""
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
     ds = make_dataset(tmp_path / "nolabels", episodes=1, length=20, with_labels=False)
-    with pytest.raises(ValueError, match="needs temporal-flow labels"):
-        make_policy_and_processors(ds.meta)
+    policy, pre, _ = make_policy_and_processors(ds.meta)  # the policy no longer looks for labels itself
+    plain = LeRobotDataset(ds.repo_id, root=ds.root, delta_timestamps=resolve_delta_timestamps(policy.config, ds.meta))
+    batch = pre(torch.utils.data.default_collate([plain[i] for i in (2, 18)]))
+    monkeypatch.setattr(policy, "_model_inputs", lambda batch: pytest.fail("the model ran"))
+    with pytest.raises(ValueError, match=r"the flow term \(flow_loss_weight=1.0\) scores the queries \[8, 15\] "
+                                         r"against flow labels, but the batch has no \['observation.temporal_flow.8', "
+                                         r"'observation.temporal_flow.8_mask', .*this batch's dataset was not made "
+                                         r"through the plugin's hook.*join_training_labels\(dataset, policy.config\)"
+                                         r".*--policy.flow_loss_weight=0"):
+        policy.forward(batch)
 
 
 def test_attention_layout_is_the_one_forward_uses(policy_bundle):

@@ -87,13 +87,22 @@ def make_policy_and_processors(ds_meta, seed=0, **overrides):
     return policy, pre, post
 
 
-def training_batch(dataset, cfg, indices=(3, 12, 20, 30)):
-    """A collated batch as lerobot-train builds it (delta timestamps resolved from the config)."""
+def training_dataset(dataset, cfg, rename_map=None):
+    """The dataset lerobot-train trains ``cfg`` on, as the plugin's make_dataset hook makes it: delta timestamps
+    resolved from the config, and with a flow term the labels joined (data.training_labels.join_training_labels)."""
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    delta = resolve_delta_timestamps(cfg, dataset.meta)
+    from lerobot_temporalflow.data.training_labels import join_training_labels
+
+    delta = resolve_delta_timestamps(cfg, dataset.meta, rename_map)
     ds = LeRobotDataset(dataset.repo_id, root=dataset.root, delta_timestamps=delta)
+    return join_training_labels(ds, cfg, rename_map) if cfg.trains_flow else ds
+
+
+def training_batch(dataset, cfg, indices=(3, 12, 20, 30)):
+    """A collated batch as lerobot-train builds it (training_dataset's items)."""
+    ds = training_dataset(dataset, cfg)
     return torch.utils.data.default_collate([ds[i] for i in indices])
 
 
