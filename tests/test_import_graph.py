@@ -127,3 +127,30 @@ def test_only_the_experiments_import_the_experiment_runners():
     edges = import_edges(modules)
     importers = sorted(m for m, targets in edges.items() if targets & runners and m not in runners)
     assert not importers, f"modules outside experiments/ import the runners: {importers}"
+
+
+MODEL = ("modeling_temporalflow", "temporal_model", "temporal")  # the policy, the model and its temporal modules
+
+
+def _reachable(edges: dict[str, set[str]], starts) -> set[str]:
+    seen, todo = set(starts), list(starts)
+    while todo:
+        for target in edges.get(todo.pop(), ()):
+            if target not in seen:
+                seen.add(target)
+                todo.append(target)
+    return seen
+
+
+def test_the_model_imports_nothing_from_data():
+    """The flow labels join the batch on the dataset side (data/training_labels.py, through the make_dataset hook):
+    the model reads batch[flow_key(rho)] and no module it imports, directly or through others, is in data/."""
+    modules = package_modules()
+    model = {m for m in modules for name in MODEL
+             if m == f"{PACKAGE}.{name}" or m.startswith(f"{PACKAGE}.{name}.")}
+    assert {f"{PACKAGE}.modeling_temporalflow", f"{PACKAGE}.temporal_model", f"{PACKAGE}.temporal"} <= model
+    edges = import_edges(modules)
+    data = f"{PACKAGE}.data"
+    reached = sorted(m for m in _reachable(edges, model) if m == data or m.startswith(data + "."))
+    paths = {m: next(src for src in sorted(model) if m in _reachable(edges, [src])) for m in reached}
+    assert not reached, "the model reaches data/: " + ", ".join(f"{m} (from {src})" for m, src in paths.items())
