@@ -22,10 +22,11 @@ from torch import Tensor, nn
 
 from .backbone import sized_pi05
 from .temporal import FlowDecoder, TemporalTokens, TokenGroup, build_attention_mask, build_cross_mask
-from .temporal.attention_layout import TokenLayout, rule_matrix
+from .temporal.attention_layout import TokenLayout
 from .temporal.attention_kernels import KERNEL_NAME, KERNELS, joint_attention
 from .temporal.attention_kernels import install as install_attention_kernels
 from .temporal.kernel_protocol import LayoutPlan, key_padding_mask
+from .temporal.sequence_plan import SequencePlan
 from .temporal.history_frames import HistoryFrames
 
 
@@ -95,7 +96,12 @@ class TemporalFlowPytorch(PI05Pytorch):
         # (_convert_openpi_state_dict) and loads strictly, so a module beside self.model would not load
         # (tests/policy/test_policy.py::test_save_and_load_round_trip_is_exact).
         self.temporal = TemporalPathway(config, vlm_width) if config.uses_history else None
-        self._layouts: dict[tuple, TokenLayout] = {}  # root host layouts by shape (see _layout)
+        # Every pass's layout, positions and kernel plan, from the config alone (temporal/sequence_plan.py)
+        self.sequence = SequencePlan(
+            frames=None if self.temporal is None else self.temporal.frames, n_cameras=len(config.image_features),
+            tokens_per_frame=self.history_tokens_per_frame, tokenizer_max_length=config.tokenizer_max_length,
+            chunk_size=config.chunk_size, mode=config.history_mode, kernel=KERNELS[config.attention_kernel],
+        )
 
     # Prefix --------------------------------------------------------------------------------------------------
     def embed_history_frame(self, frame: Tensor) -> Tensor:
@@ -141,30 +147,25 @@ class TemporalFlowPytorch(PI05Pytorch):
 
     def std_layout(self, images, std_len: int) -> TokenLayout:
         """P_std's groups in pi05's order (embed_prefix: every camera's image tokens, then the language tokens), after
-        checking its padded length (the temporal positions start after it)."""
+        checking that pi05's prefix has the length the plan was made for (the temporal positions start after it)."""
         self._check_std_len(std_len)
         n_images = sum(self._num_image_tokens(img) for img in images)
-        return self._layout(("std", n_images, std_len), lambda: TokenLayout.of(
-            [TokenGroup.IMAGE] * n_images + [TokenGroup.LANGUAGE] * (std_len - n_images)))
-
-    def _layout(self, key: tuple, make) -> TokenLayout:
-        # The root layouts, by shape (layouts built from them are kept on them: TokenLayout.derived), so their
-        # device tensors and block plans are made once.
-        if key not in self._layouts:
-            self._layouts[key] = make()
-        return self._layouts[key]
+        if n_images != len(self.sequence.std) - self.config.tokenizer_max_length:
+            raise ValueError(
+                f"{len(images)} camera image(s) give {n_images} image tokens, expected "
+                f"{len(self.config.image_features)} cameras x {self.history_tokens_per_frame} "
+                f"(image_resolution={self.config.image_resolution})"
+            )
+        return self.sequence.std
 
     def temporal_layout(self) -> TokenLayout:
         """The appended block in prefix order: each history frame's N patches, then the queries (eq. prefix)."""
-        if self.temporal is None:
-            return TokenLayout(())
-        return self._layout(("temporal",), lambda: TokenLayout(
-            self.temporal.frames.block_groups(self.history_tokens_per_frame)))
+        return self.sequence.temporal
 
     def prefix_layout(self, images, std_len: int) -> TokenLayout:
         """[P_std; appended block] of the full prefix pass."""
-        std = self.std_layout(images, std_len)
-        return std.derived("full prefix", lambda: std + self.temporal_layout())
+        self.std_layout(images, std_len)
+        return self.sequence.prefix
 
     @property
     def std_prefix_len(self) -> int:
@@ -194,15 +195,15 @@ class TemporalFlowPytorch(PI05Pytorch):
         """
         bsize = std_pad_masks.shape[0]
         std = torch.cumsum(std_pad_masks, dim=1) - 1  # (B, P_std), pi05's
-        temporal = self.temporal_positions(temporal_slots, bsize, std.device)  # (B, K)
-        actions = std_pad_masks.sum(dim=1, keepdim=True) + torch.arange(suffix_len, device=std.device)[None]
+        temporal = self.sequence.temporal_positions(temporal_slots, bsize)  # (B, K)
+        actions = self.action_positions(std_pad_masks.sum(dim=1, keepdim=True), suffix_len)  # (B, suffix_len)
         return torch.cat([std, temporal, actions], dim=1)
 
-    def temporal_positions(self, temporal_slots: range, bsize: int, device) -> Tensor:
-        """(B, K) RoPE positions of the appended block's slots: slot k at ``std_prefix_len + k`` (the one place the
-        rule is written; position_ids and the background pass both use it)."""
-        start = self.std_prefix_len + temporal_slots.start
-        return torch.arange(start, start + len(temporal_slots), device=device)[None].expand(bsize, -1)
+    @staticmethod
+    def action_positions(n_std_real: Tensor, suffix_len: int) -> Tensor:
+        """(B, suffix_len) RoPE positions of the action tokens: right after P_std's real tokens (n_std_real (B, 1)),
+        as pi05's (modeling_pi05.py ``denoise_step``), in training and in every denoising step, in any column order."""
+        return n_std_real + torch.arange(suffix_len, device=n_std_real.device)[None]
 
     def _num_image_tokens(self, image: Tensor) -> int:
         patch = self.paligemma_with_expert.paligemma.config.vision_config.patch_size
@@ -212,8 +213,9 @@ class TemporalFlowPytorch(PI05Pytorch):
                         suffix_len: int) -> tuple[TokenLayout, Tensor]:
         """Layout and pad masks (B, T) of prefix + action suffix."""
         bsize = prefix_pad_masks.shape[0]
-        layout = prefix_layout.derived(("with actions", suffix_len),
-                                       lambda: prefix_layout + TokenLayout.of([TokenGroup.ACTION] * suffix_len))
+        if suffix_len != len(self.sequence.actions):
+            raise ValueError(f"an action suffix of {suffix_len} tokens, expected chunk_size={self.config.chunk_size}")
+        layout = self.sequence.with_actions(prefix_layout)
         pad = torch.cat([prefix_pad_masks, prefix_pad_masks.new_ones(bsize, suffix_len)], dim=1)
         return layout, pad
 
@@ -260,7 +262,7 @@ class TemporalFlowPytorch(PI05Pytorch):
         groups, pad_masks = self.sequence_groups(prefix_pad_masks, prefix_groups, suffix_len)
         n_std = prefix_groups.std_len  # P_std first, then the appended block
         position_ids = self.position_ids(prefix_pad_masks[:, :n_std], range(len(prefix_groups) - n_std), suffix_len)
-        plan = self.attention_plan(groups, groups, prefix_pad_masks.device)
+        plan = self.sequence.kernel_plan("training", prefix_pad_masks.device)
         mask_4d = self.attention_mask_4d(plan, groups, pad_masks, groups, pad_masks)
 
         def forward_func(prefix_embs, suffix_embs, mask_4d, position_ids, adarms_cond):
@@ -297,22 +299,19 @@ class TemporalFlowPytorch(PI05Pytorch):
             preds[rho] = self.temporal.decoders[f"flow_{rho}"](patches, query)
         return preds
 
-    def attention_plan(self, row_groups: TokenLayout, col_groups: TokenLayout, device) -> LayoutPlan | None:
-        """What the configured kernel evaluates these rows over these columns with (temporal/attention_kernels.py,
-        made once per layout pair); None: dense."""
-        return KERNELS[self.config.attention_kernel].plan(row_groups, col_groups, self.config.history_mode, device)
-
     def _backbone_dtype(self) -> torch.dtype:
         return self.paligemma_with_expert.paligemma.model.language_model.layers[0].self_attn.q_proj.weight.dtype
 
     # Inference -----------------------------------------------------------------------------------------------
-    def _prefix_pass(self, embs, row_groups, row_pads, col_groups, col_pads, position_ids, past_key_values=None):
-        """The VLM over prefix rows (pi05's prefix/KV pass, modeling_pi05.py ``sample_actions``), optionally on top
-        of cached columns. Returns (prefix_out (B, rows, D), past_key_values over all columns).
+    def _prefix_pass(self, pass_name: str, embs, row_pads, col_pads, position_ids, past_key_values=None):
+        """The VLM over the rows of the SequencePlan's pass ``pass_name`` (pi05's prefix/KV pass, modeling_pi05.py
+        ``sample_actions``), optionally on top of cached columns. Returns (prefix_out (B, rows, D), past_key_values
+        over all columns).
 
         The language model is called as PaliGemmaWithExpertModel.forward calls it for a prefix-only pass, one level
         down so that the plan can go with it: its ``block_plan`` keyword reaches our kernel (dispatch_attention)."""
-        plan = self.attention_plan(row_groups, col_groups, embs.device)
+        row_groups, col_groups = self.sequence.passes[pass_name].rows, self.sequence.passes[pass_name].cols
+        plan = self.sequence.kernel_plan(pass_name, embs.device)
         language_model = self.paligemma_with_expert.paligemma.model.language_model
         # pi05 sets "eager" here (modeling_pi05.py sample_actions); the plan-aware kernel is eager without a plan.
         language_model.config._attn_implementation = KERNEL_NAME  # noqa: SLF001
@@ -336,9 +335,8 @@ class TemporalFlowPytorch(PI05Pytorch):
         )
         n_std = prefix_groups.std_len  # P_std first, then the appended block
         position_ids = self.position_ids(prefix_pad_masks[:, :n_std], range(len(prefix_groups) - n_std))
-        prefix_out, past_key_values = self._prefix_pass(
-            prefix_embs, prefix_groups, prefix_pad_masks, prefix_groups, prefix_pad_masks, position_ids
-        )
+        prefix_out, past_key_values = self._prefix_pass("prefix", prefix_embs, prefix_pad_masks, prefix_pad_masks,
+                                                        position_ids)
         return prefix_out, past_key_values, prefix_pad_masks, prefix_groups
 
     @torch.no_grad()
@@ -361,11 +359,13 @@ class TemporalFlowPytorch(PI05Pytorch):
         tokens = self.temporal.tokens.frame_tokens(
             features, frame.slot, torch.zeros(bsize, dtype=torch.bool, device=features.device)
         )  # (B, N, D)
-        groups = self._layout(("frame", rho, n_patch), lambda: TokenLayout.of([frame.patch_group] * n_patch))
+        if n_patch != self.history_tokens_per_frame:
+            raise ValueError(
+                f"history features have {n_patch} tokens per frame, expected {self.history_tokens_per_frame}")
         pads = torch.ones(bsize, n_patch, dtype=torch.bool, device=features.device)
-        position_ids = self.temporal_positions(self.temporal.frames.frame_slots(rho, n_patch), bsize,
-                                               features.device)  # (B, N): this frame's slots in the block
-        _, past_key_values = self._prefix_pass(tokens, groups, pads, groups, pads, position_ids)
+        position_ids = self.sequence.temporal_positions(self.temporal.frames.frame_slots(rho, n_patch),
+                                                        bsize)  # (B, N): this frame's slots in the block
+        _, past_key_values = self._prefix_pass(f"frame {rho}", tokens, pads, pads, position_ids)
         return HistoryKV(rho, tuple(tuple(layer) for layer in past_key_values))
 
     def encode_prefix_cached(self, images, img_masks, tokens, masks, history_kv: list[HistoryKV]):
@@ -382,7 +382,7 @@ class TemporalFlowPytorch(PI05Pytorch):
             )
         history_kv = sorted(history_kv, key=lambda kv: self.temporal.frames[kv.rho].slot)  # prefix order
         std_embs, std_pads, _ = self.embed_prefix(images, img_masks, tokens, masks)
-        std_layout = self.std_layout(images, std_embs.shape[1])
+        self.std_layout(images, std_embs.shape[1])  # checks pi05's prefix is the planned one
         bsize = std_embs.shape[0]
         temporal = self.temporal_layout()
         n_hist_tokens = len(history_kv) * self.history_tokens_per_frame
@@ -393,8 +393,7 @@ class TemporalFlowPytorch(PI05Pytorch):
             row_pads = torch.cat([std_pads, std_pads.new_ones(bsize, n_queries)], dim=1)
         if self._backbone_dtype() == torch.bfloat16:
             row_embs = row_embs.to(torch.bfloat16)
-        row_groups = std_layout.derived("cached rows", lambda: std_layout + temporal[n_hist_tokens:])
-        col_groups = std_layout.derived("cached cols", lambda: temporal[:n_hist_tokens] + row_groups)
+        col_groups = self.sequence.cached_cols  # [V15; V8; P_std; q8; q15]
         col_pads = torch.cat([std_pads.new_ones(bsize, n_hist_tokens), row_pads], dim=1)
         position_ids = self.position_ids(std_pads, range(n_hist_tokens, n_hist_tokens + n_queries))
         # per layer: (B, H_kv, N, D) per frame -> (B, H_kv, H*N, D) in prefix order
@@ -406,9 +405,8 @@ class TemporalFlowPytorch(PI05Pytorch):
                 for i in range(len(history_kv[0].layers))
             )
         )
-        prefix_out, past_key_values = self._prefix_pass(
-            row_embs, row_groups, row_pads, col_groups, col_pads, position_ids, past_key_values=cache
-        )
+        prefix_out, past_key_values = self._prefix_pass("cached", row_embs, row_pads, col_pads, position_ids,
+                                                        past_key_values=cache)
         return prefix_out, past_key_values, col_pads, col_groups
 
     @torch.no_grad()
@@ -466,38 +464,28 @@ class TemporalFlowPytorch(PI05Pytorch):
         makes each step's cache pi0.5's plus the two queries. multi_frame (actions read the history) keeps all.
         Returns (cache, pad masks, layout) over the kept columns, in their order. Which columns is decided on the host.
         """
-        mode = self.config.history_mode
-
-        def readable_columns() -> tuple[int, ...]:
-            readable = rule_matrix(mode)[int(TokenGroup.ACTION)].tolist()  # (G,) on the host
-            return tuple(i for i, g in enumerate(prefix_groups.groups) if readable[g])
-
-        kept = prefix_groups.derived(("action readable", mode), readable_columns)
-        if len(kept) == len(prefix_groups):
+        kind = self.sequence.prefix_variant(prefix_groups)  # "prefix" (full pass) or "cached" (replan)
+        readable = self.sequence.readable[kind]
+        if len(readable.kept) == len(prefix_groups):
             return past_key_values, prefix_pad_masks, prefix_groups
-        first, last = kept[0], kept[-1] + 1
-        contiguous = last - first == len(kept)  # the cached pass's [V15; V8; P_std; q8; q15]: a slice
-        index = slice(first, last) if contiguous else prefix_groups.device_tensor(
-            ("action readable", mode), prefix_pad_masks.device, lambda: torch.tensor(kept))
+        first, last = readable.kept[0], readable.kept[-1] + 1
+        index = slice(first, last) if readable.contiguous else self.sequence.readable_index(kind)
 
         def cut(x: Tensor) -> Tensor:  # (B, H_kv, P, D) -> (B, H_kv, kept, D)
-            return x[:, :, index] if contiguous else x.index_select(2, index)
+            return x[:, :, index] if readable.contiguous else x.index_select(2, index)
 
         cache = DynamicCache(tuple((cut(k), cut(v), sliding) for k, v, sliding in past_key_values))
-        layout = prefix_groups.derived(("action readable layout", mode),
-                                       lambda: TokenLayout(tuple(prefix_groups.groups[i] for i in kept)))
-        return cache, prefix_pad_masks[:, index], layout
+        return cache, prefix_pad_masks[:, index], readable.layout
 
     def denoise_step(self, prefix_pad_masks, past_key_values, x_t, timestep, *, prefix_groups):
         """One Euler step's velocity (PI05Pytorch.denoise_step) with the action rows of the shared layout."""
         suffix_embs, _, _, adarms_cond = self.embed_suffix(x_t, timestep)
         suffix_len = suffix_embs.shape[1]
         groups, pads = self.sequence_groups(prefix_pad_masks, prefix_groups, suffix_len)
-        rows = self._layout(("action rows", suffix_len), lambda: groups[-suffix_len:])
-        plan = self.attention_plan(rows, groups, x_t.device)  # action rows over the cached prefix + suffix keys
-        # pi05's action positions: right after P_std's real tokens (= training's position_ids), in any column order
-        prefix_offsets = torch.sum(prefix_pad_masks & prefix_groups.is_std(x_t.device)[None], dim=-1)[:, None]
-        position_ids = prefix_offsets + torch.arange(suffix_len, device=x_t.device)[None]
+        step = self.sequence.denoise_pass(prefix_groups)  # action rows over the cached prefix + suffix keys
+        rows, plan = step.rows, self.sequence.kernel_plan(step.name, x_t.device)
+        std_columns = self.sequence.std_columns(prefix_groups)[None]  # (1, P): P_std's columns, in any column order
+        position_ids = self.action_positions(torch.sum(prefix_pad_masks & std_columns, dim=-1)[:, None], suffix_len)
         expert = self.paligemma_with_expert.gemma_expert.model
         expert.config._attn_implementation = KERNEL_NAME  # noqa: SLF001
         # PaliGemmaWithExpertModel.forward's suffix-only call, one level down so the plan goes with it (block_plan):

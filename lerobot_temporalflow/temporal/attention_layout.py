@@ -20,7 +20,7 @@ Rules (row = query token, column = key token):
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from enum import IntEnum
 
 import torch
@@ -97,14 +97,12 @@ class TokenLayout:
     """The token group of every position of a sequence, held on the host.
 
     A layout depends on the cameras, the prompt budget and the mode only, never on values, so everything derived from
-    it (the block plan, P_std's length, a frame's positions, the action-readable columns) is computed here on the host:
-    nothing is read back from the device in a training or denoising step. Whatever is derived from a layout (its
-    device tensors, a group's positions, the layouts built from it) is made once and kept on it (``derived``), so a
-    step that meets the same layout again only looks it up.
+    it (the block plan, P_std's length, a frame's positions, the action-readable columns) is computed on the host:
+    nothing is read back from the device in a training or denoising step. The layouts of a configuration, and what is
+    derived from them, are made once by temporal/sequence_plan.SequencePlan.
     """
 
     groups: tuple[int, ...]
-    _derived: dict = field(default_factory=dict, compare=False, hash=False, repr=False)
 
     @classmethod
     def of(cls, groups) -> TokenLayout:
@@ -122,29 +120,9 @@ class TokenLayout:
     def __getitem__(self, index: slice) -> TokenLayout:
         return TokenLayout(self.groups[index])
 
-    def derived(self, key, make):
-        """``make()``, computed from this layout alone, made on the first call with ``key`` and kept."""
-        if key not in self._derived:
-            self._derived[key] = make()
-        return self._derived[key]
-
-    def device_tensor(self, key, device, make) -> Tensor:
-        """The host tensor ``make()`` on ``device``, made once per (key, device)."""
-        def on_device() -> Tensor:
-            # A tensor made under torch.inference_mode (lerobot-eval) could not be saved for a later training
-            # backward: make it as an ordinary tensor.
-            with torch.inference_mode(False):
-                return make().to(device)
-
-        return self.derived((key, torch.device(device)), on_device)
-
     def ids(self, device) -> Tensor:
-        """(T,) long group ids on ``device``."""
-        return self.device_tensor("ids", device, lambda: torch.tensor(self.groups, dtype=torch.long))
-
-    def is_std(self, device) -> Tensor:
-        """(T,) bool: P_std positions (V0 of every camera and L, pi05's own prefix)."""
-        return self.device_tensor("std", device, lambda: torch.tensor([g in _STD_IDS for g in self.groups]))
+        """(T,) long group ids on ``device`` (an upload, never a read-back)."""
+        return torch.tensor(self.groups, dtype=torch.long, device=device)
 
     @functools.cached_property
     def std_len(self) -> int:
@@ -153,14 +131,18 @@ class TokenLayout:
 
     def positions(self, group: TokenGroup) -> tuple[int, ...]:
         """Indices of ``group``'s positions, in order."""
-        return self.derived(("positions", int(group)),
-                            lambda: tuple(i for i, g in enumerate(self.groups) if g == int(group)))
+        return tuple(i for i, g in enumerate(self.groups) if g == int(group))
 
     def names(self) -> list[str]:
         return [GROUP_NAMES[TokenGroup(g)] for g in self.groups]
 
 
 _STD_IDS = frozenset(int(g) for g in _P_STD)
+
+
+def is_std_group(group: int) -> bool:
+    """Whether ``group`` belongs to P_std (V0 of every camera and L: pi05's own prefix)."""
+    return int(group) in _STD_IDS
 
 
 def _group_ids(groups: TokenLayout | Tensor, device) -> Tensor:

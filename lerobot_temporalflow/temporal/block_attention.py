@@ -27,7 +27,6 @@ model's forward for the prefix-only and suffix-only passes) is temporal/attentio
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 
 import torch
@@ -71,16 +70,12 @@ def plan_blocks(row_layout: TokenLayout, col_layout: TokenLayout, mode: str, dev
     The rows of a group read the columns whose group its rule allows (attention_layout._RULES); consecutive rows
     with the same readable set form one block. Padding stays in the additive mask, which is sliced per block.
     Planned on the host from the layouts (no device read-back); ``device`` only holds a non-contiguous column index.
+    The model plans each of its passes once (temporal/sequence_plan.SequencePlan.kernel_plan).
     """
-    return _plan(row_layout.groups, col_layout.groups, mode, torch.device(device))
-
-
-@functools.lru_cache(maxsize=64)  # one layout per (cameras, token length, mode): planned once, not every step
-def _plan(row_groups: tuple[int, ...], col_groups: tuple[int, ...], mode: str, device: torch.device) -> BlockPlan:
-    # A cached index made under torch.inference_mode (lerobot-eval, select_action) could not be used by a later
+    # A column index made under torch.inference_mode (lerobot-eval, select_action) could not be used by a later
     # training forward ("Inference tensors cannot be saved for backward"): build it as an ordinary tensor.
     with torch.inference_mode(False):
-        return _build_plan(row_groups, col_groups, mode, device)
+        return _build_plan(row_layout.groups, col_layout.groups, mode, torch.device(device))
 
 
 def _build_plan(row_groups: tuple[int, ...], col_groups: tuple[int, ...], mode: str, device) -> BlockPlan:

@@ -62,15 +62,11 @@ class FlexPlan(LayoutPlan):
 
 
 def plan_flex(row_layout: TokenLayout, col_layout: TokenLayout, mode: str, device="cpu") -> FlexPlan:
-    """The BlockMask of ``row_layout`` over ``col_layout``; planned on the host from the layouts, kept per layout."""
-    return _plan(row_layout.groups, col_layout.groups, mode, torch.device(device))
-
-
-@functools.lru_cache(maxsize=64)  # one layout per (cameras, token length, mode), as block_attention._plan
-def _plan(row_groups: tuple[int, ...], col_groups: tuple[int, ...], mode: str, device: torch.device) -> FlexPlan:
+    """The BlockMask of ``row_layout`` over ``col_layout``, planned on the host from the layouts (the model plans each
+    of its passes once: temporal/sequence_plan.SequencePlan.kernel_plan)."""
     # made as ordinary tensors even under torch.inference_mode, so that a later training backward can save them
     with torch.inference_mode(False):
-        return _build_plan(row_groups, col_groups, mode, device, rule_matrix(mode))
+        return _build_plan(row_layout.groups, col_layout.groups, mode, torch.device(device), rule_matrix(mode))
 
 
 def _build_plan(row_groups, col_groups, mode, device, rule: Tensor) -> FlexPlan:

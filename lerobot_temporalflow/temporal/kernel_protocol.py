@@ -9,9 +9,10 @@ the key padding. It does so in two steps:
 
 ``AttentionKernel.plan(rows, cols, mode, device)``
     On the host, from the two TokenLayouts alone (the group id of every query row and key column, and the mode's
-    rules ``attention_layout.rule_matrix``): whatever the kernel precomputes for that layout pair, made once and
-    kept. Returns a ``LayoutPlan``, or None for a kernel that needs none (dense: the rules then travel in the full
-    (B, 1, Tq, Tk) mask and transformers' eager kernel evaluates them).
+    rules ``attention_layout.rule_matrix``): whatever the kernel precomputes for that layout pair (the model
+    asks once per pass and device: temporal/sequence_plan.SequencePlan.kernel_plan). Returns a ``LayoutPlan``, or
+    None for a kernel that needs none (dense: the rules then travel in the full (B, 1, Tq, Tk) mask and
+    transformers' eager kernel evaluates them).
 
 ``LayoutPlan.attend(module, query, key, value, attention_mask, scaling, dropout)``
     Per call: query (B, H, Tq, D), key / value (B, H_kv, Tk, D) as GemmaAttention hands them (before GQA's
@@ -57,7 +58,7 @@ class AttentionKernel(abc.ABC):
 
     @abc.abstractmethod
     def plan(self, rows: TokenLayout, cols: TokenLayout, mode: str, device) -> LayoutPlan | None:
-        """Host-side, from the layouts alone, kept per layout pair; None: the full layout mask, eager."""
+        """Host-side, from the layouts alone; None: the full layout mask, eager."""
 
 
 def key_padding_mask(col_pads: Tensor) -> Tensor:

@@ -57,8 +57,6 @@ def test_every_configurable_kernel_is_registered_and_follows_the_protocol():
     assert isinstance(plans["block_sparse"], BlockPlan) and isinstance(plans["flex"], FlexPlan)
     for plan in (plans["block_sparse"], plans["flex"]):
         assert isinstance(plan, LayoutPlan) and (plan.q_len, plan.k_len) == (len(groups), len(groups))
-    # planned once per layout pair: the same object comes back
-    assert KERNELS["flex"].plan(groups, groups, "queries", "cpu") is plans["flex"]
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -192,8 +190,7 @@ def test_flex_refuses_attention_dropout():
 def test_a_flex_mask_first_made_in_inference_mode_serves_a_training_backward():
     groups = layout("queries") + TokenLayout.of([G.ACTION] * 2)  # a layout no other test plans
     with torch.inference_mode():
-        plan = plan_flex(groups, groups, "queries")  # kept here, as lerobot-eval would
-    assert plan_flex(groups, groups, "queries") is plan
+        plan = plan_flex(groups, groups, "queries")  # made here and kept, as the model's SequencePlan would
     t = len(groups)
     q, k, v = qkv(t, t, seed=7)
     out, grads = evaluate(plan, q, k, v, key_padding_mask(torch.ones(2, t, dtype=torch.bool)))

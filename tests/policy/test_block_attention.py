@@ -121,8 +121,7 @@ def test_a_layout_is_planned_on_the_host_never_from_a_device_tensor():
         TokenLayout.of(torch.tensor([0, 1]))
     groups = layout("queries")
     assert groups.std_len == 10 and groups.positions(G.QUERY_8) == (20,) and groups.positions(G.HISTORY_8)[0] == 15
-    assert torch.equal(groups.ids("cpu"), torch.tensor(groups.groups)) and groups.ids("cpu") is groups.ids("cpu")
-    assert groups.is_std("cpu").tolist() == [True] * 10 + [False] * 15
+    assert torch.equal(groups.ids("cpu"), torch.tensor(groups.groups))
 
 
 @pytest.mark.parametrize("mode", ["queries", "multi_frame"])
@@ -173,8 +172,7 @@ def test_a_plan_first_made_in_inference_mode_serves_a_training_backward():
     groups = layout("queries")
     groups = groups + TokenLayout.of([G.ACTION])  # a layout no other test plans
     with torch.inference_mode():
-        plan = plan_blocks(groups, groups, "queries")  # cached here, as lerobot-eval would
-    assert plan_blocks(groups, groups, "queries") is plan
+        plan = plan_blocks(groups, groups, "queries")  # made here and kept, as the model's SequencePlan would
     t = len(groups)
     q, k, v = (torch.randn(1, h, t, 16, requires_grad=True) for h in (8, 2, 2))
     mask = prepare_attention_masks_4d(build_attention_mask(groups, torch.ones(1, t, dtype=torch.bool), "queries"))

@@ -482,13 +482,13 @@ def test_a_wrong_flex_mask_is_caught(built, monkeypatch):
         rule[TokenGroup.ACTION, TokenGroup.HISTORY_8] = True
         return rule
 
-    flex_kernel._plan.cache_clear()  # the kept BlockMasks were made with the right rule
+    flex.model.sequence._kernel_plans.clear()  # the kept BlockMasks were made with the right rule
     monkeypatch.setattr(flex_kernel, "rule_matrix", wrong_rule)
     try:
         wrong = training_velocity(flex, batch, noise, time)
     finally:
         monkeypatch.undo()
-        flex_kernel._plan.cache_clear()
+        flex.model.sequence._kernel_plans.clear()
     with pytest.raises(AssertionError, match="more than summation order explains") as refused:
         assert_equal_up_to_summation_order(wrong, want, what="velocity, actions reading V8")
     print(refused.value)
