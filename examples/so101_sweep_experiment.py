@@ -20,6 +20,13 @@ and measured on 24 held-out episodes (the same noise/time draws per frame for ev
   the right way (so101_sweep.replan_directions); the single-frame ceiling by the Bayes single-frame sampler acting
   through LeRobot's eval loop (so101_sweep.single_frame_oracle_success).
 
+With --distractor (issue 32's third regime) a spinner in the head camera turns with the robot's pan in the training
+episodes and in the held-out ones ("correlated"), and the held-out episodes are recorded a second time with the same
+seeds and the spinner turning against the pan ("anticorrelated", OUT/data/heldout_anti): the held-out measures and
+the diagnostic run on both, and a table sets them side by side per row with the paired change (anticorrelated -
+correlated). The labels stay robot-only. A row that reads "whatever moves" pays for it on the flipped episodes; a
+single-frame row cannot (the single-frame distribution is the same in both: so101_sweep.DISTRACTORS).
+
 Each row-seed writes its stages under OUT/runs/<row>/seed<k>/ and skips what exists; a killed training resumes from
 its last checkpoint (`lerobot-train --resume=true`, a checkpoint every --save-every steps), so the whole table
 survives being stopped. `--jobs 2` runs two row-seeds at once (one core each).
@@ -145,8 +152,10 @@ def training_seconds(run: Path) -> float:
 
 
 def measure_stage(run: Path, ckpt: Path, heldout: Path, a) -> dict:
+    """The held-out measures of a checkpoint on the recording ``heldout``, into ``run``/heldout.json."""
     out = run / "heldout.json"
     if not out.is_file():
+        run.mkdir(parents=True, exist_ok=True)
         run_logged(["nice", "-n", str(a.nice), sys.executable, __file__, "measure", f"--checkpoint={ckpt}",
                     f"--heldout={heldout}", f"--train={heldout.parent / 'train'}", f"--json={out}"],
                    run / "heldout.log")
@@ -154,12 +163,36 @@ def measure_stage(run: Path, ckpt: Path, heldout: Path, a) -> dict:
 
 
 def diagnose_stage(run: Path, ckpt: Path, heldout: Path, a) -> dict:
+    """lerobot-temporalflow-diagnose of a checkpoint on ``heldout``, into ``run``/diagnose."""
     out = run / "diagnose" / "diagnostics.json"
     if not out.is_file():
+        run.mkdir(parents=True, exist_ok=True)
         run_logged(["nice", "-n", str(a.nice), str(VENV_BIN / "lerobot-temporalflow-diagnose"),
                     f"--checkpoint={ckpt}", f"--dataset-root={heldout}", f"--out={out.parent}",
                     f"--max-frames={a.diagnose_frames}"], run / "diagnose.log")
     return json.loads(out.read_text())
+
+
+def diagnose_summary(diag: dict) -> dict:
+    """A row-seed's result fields from a diagnostic: the loss changes and the decoders' end-point errors."""
+    return {"diagnose": {c: v.get("relative_change", {}) for c, v in diag["loss"].items() if c != "correct"},
+            "flow_epe": {rho: {"model": f["epe_px"]["mean"], "zero": f["zero_flow_epe_px"]["mean"]}
+                         for rho, f in diag.get("flow", {}).items() if "epe_px" in f}}
+
+
+# The distractor regime's recordings (--distractor): the spinner's setting of each, and the held-out recording
+# measured a second time with the spinner's motion flipped (same episodes, same seeds, same draws per frame).
+ANTI = "anticorrelated"
+ANTI_HELDOUT = "heldout_anti"
+
+
+def recordings(a) -> list[tuple[str, int, int, str | None]]:
+    """(name under OUT/data, episodes, data seed, distractor) of every recording the experiment needs."""
+    spin = "correlated" if a.distractor else None
+    out = [("train", a.episodes, a.data_seed, spin), ("heldout", a.heldout_episodes, a.data_seed + 1, spin)]
+    if a.distractor:
+        out.append((ANTI_HELDOUT, a.heldout_episodes, a.data_seed + 1, ANTI))
+    return out
 
 
 def eval_stage(run: Path, ckpt: Path, a, out: Path | None = None, policy_overrides: dict | None = None) -> dict:
@@ -173,6 +206,7 @@ def eval_stage(run: Path, ckpt: Path, a, out: Path | None = None, policy_overrid
         run_logged(["nice", "-n", str(a.nice), str(VENV_BIN / "lerobot-eval"), f"--policy.path={ckpt}",
                     "--policy.device=cpu", *(f"--policy.{k}={v}" for k, v in overrides.items()),
                     "--env.type=so101_sweep", f"--env.episode_length={a.eval_length}",
+                    *(["--env.distractor=correlated"] if getattr(a, "distractor", False) else []),
                     f"--env.rollout_log={out / 'rollouts.jsonl'}",
                     f"--eval.n_episodes={a.eval_episodes}", "--eval.batch_size=1", "--eval.use_async_envs=false",
                     f"--seed={a.eval_seed}", f"--output_dir={out}"], out.parent / f"{out.name}.log")
@@ -314,7 +348,10 @@ def row_seed(root: Path, row: str, seed: int, a) -> dict:
         if path is not None and path.is_file():
             result = json.loads(path.read_text())
             if (result["steps"], result["batch_size"]) == (a.steps, a.batch_size):
-                return result
+                if not a.distractor or ANTI in result:
+                    return result
+                print(f"{path}: not measured on the anticorrelated held-out episodes yet: measuring", flush=True)
+                break
             print(f"{path}: measured at {result['steps']} steps x batch {result['batch_size']}, not "
                   f"{a.steps} x {a.batch_size}: measuring again", flush=True)
     run.mkdir(parents=True, exist_ok=True)
@@ -326,17 +363,20 @@ def row_seed(root: Path, row: str, seed: int, a) -> dict:
     t = time.perf_counter()
     heldout = measure_stage(run, ckpt, root / "data" / "heldout", a)
     diag = diagnose_stage(run, ckpt, root / "data" / "heldout", a)
+    if a.distractor:  # the same checkpoint on the held-out episodes with the spinner's motion flipped
+        anti_heldout = measure_stage(run / ANTI, ckpt, root / "data" / ANTI_HELDOUT, a)
+        anti_diag = diagnose_stage(run / ANTI, ckpt, root / "data" / ANTI_HELDOUT, a)
     times["measure_s"] = time.perf_counter() - t
     t = time.perf_counter()
     ev = eval_stage(run, ckpt, a)
     times["eval_s"] = time.perf_counter() - t
     init = init_checkpoint(a, seed)
     result = {"row": row, "seed": seed, "steps": a.steps, "batch_size": a.batch_size, "heldout": heldout,
-              "init_from": None if init is None else str(init),
-              "diagnose": {c: v.get("relative_change", {}) for c, v in diag["loss"].items() if c != "correct"},
-              "flow_epe": {rho: {"model": f["epe_px"]["mean"], "zero": f["zero_flow_epe_px"]["mean"]}
-                           for rho, f in diag.get("flow", {}).items() if "epe_px" in f},
+              "init_from": None if init is None else str(init), **diagnose_summary(diag),
               "eval": ev, "seconds": times}
+    if a.distractor:
+        result["distractor"] = "correlated"  # training, held-out and eval episodes
+        result[ANTI] = {"heldout": anti_heldout, **diagnose_summary(anti_diag)}
     done.write_text(json.dumps(result, indent=1))
     if kept is not None:  # the table's numbers and the per-frame losses (the paired comparison with the bound)
         kept.parent.mkdir(parents=True, exist_ok=True)
@@ -543,12 +583,14 @@ def table(root: Path, results: Path | None = None) -> str:
         return "no row-seed has finished yet"
     budgets = {}
     for d, p in found.values():
-        budgets.setdefault((d["steps"], d["batch_size"], bool(d.get("init_from"))), []).append(p)
+        budgets.setdefault((d["steps"], d["batch_size"], bool(d.get("init_from")), d.get("distractor", "")),
+                           []).append(p)
     if len(budgets) > 1:  # one table is one budget: rows trained for different steps are not comparable
         raise ValueError("these results were trained with different budgets; print one --out / --results pair at a "
-                         "time: " + "; ".join(f"{s} steps x batch {b}{', fine-tuned' if f else ''}: "
+                         "time: " + "; ".join(f"{s} steps x batch {b}{', fine-tuned' if f else ''}"
+                                              f"{f', distractor {dis}' if dis else ''}: "
                                               f"{', '.join(str(p) for p in ps[:3])}{' …' if len(ps) > 3 else ''}"
-                                              for (s, b, f), ps in budgets.items()))
+                                              for (s, b, f, dis), ps in budgets.items()))
     h = done[0]["heldout"]
     prim, other = primary_split(h), h["other"]
     episodes = len(set(h["per_frame"]["episode"]))
@@ -608,6 +650,7 @@ def table(root: Path, results: Path | None = None) -> str:
             f"{interval([primary_split(r['heldout'])['sampled_error'] for r in rs])} | {diag('removed')} | "
             f"{diag('swapped')} | {diag('other_episode')} | {epe_s} | {right} | {k}/{n} [{lo:.2f}, {hi:.2f}] | "
             f"{np.mean([r['seconds']['train_s'] for r in rs]) / 60:.1f} |")
+    lines += distractor_table(done)
     lines += precision_table(done, json.loads(oracle[-1].read_text()) if oracle else None)
     compared = comparison_table(done)
     if compared:
@@ -644,6 +687,70 @@ def table(root: Path, results: Path | None = None) -> str:
                 lines.append(f"| {name} | {setting} | {r['successes']}/{r['n']} | {rp['right_way']}/{rp['replans']} | "
                              f"{rp['at_end_rmse_rad']:.3f} | {rp['roughness_rad']:.3f} |")
     return "\n".join(lines)
+
+
+def flip_change(result: dict) -> tuple[float, float] | None:
+    """A row-seed's flow-matching loss on the anticorrelated held-out episodes minus on the correlated ones, paired
+    frame by frame (the same episodes, frames and noise/time draws; only the spinner's motion differs), on the
+    primary frames, with a 95 % t interval across the held-out episodes. None without the anticorrelated measure."""
+    if ANTI not in result:
+        return None
+    pc, pa = result["heldout"]["per_frame"], result[ANTI]["heldout"]["per_frame"]
+    if pc["episode"] != pa["episode"] or pc["ambiguous"] != pa["ambiguous"] or pc.get("scored") != pa.get("scored"):
+        raise ValueError(f"{result['row']} seed {result['seed']}: the correlated and anticorrelated held-out "
+                         "recordings hold different frames; they must be the same episodes")
+    diff = np.asarray(pa["flow_matching_loss"]) - np.asarray(pc["flow_matching_loss"])
+    return primary_per_episode(diff, pc)
+
+
+def distractor_table(done: list[dict]) -> list[str]:
+    """The distractor regime per row: each measure on the correlated held-out episodes (as trained) next to the
+    anticorrelated ones (the spinner's motion flipped), and the paired change anticorrelated - correlated."""
+    with_anti = [d for d in done if ANTI in d]
+    if not with_anti:
+        return []
+    bound_c = primary_split(with_anti[0]["heldout"])["flow_matching_bound"]
+    bound_a = primary_split(with_anti[0][ANTI]["heldout"])["flow_matching_bound"]
+    lines = ["", "Distractor: the spinner in the head camera turns with the pan in training and in the correlated "
+             "held-out episodes, against it in the anticorrelated ones (the same episodes, seeds and draws per "
+             f"frame; the labels robot-only). Single-frame bound on the primary frames: {bound_c:.4f} correlated, "
+             f"{bound_a:.4f} anticorrelated (one frame shows the same in both). Each cell: correlated → "
+             "anticorrelated.", "",
+             "| row | seeds | FM loss, primary | minus the bound, across seeds (95 %) | anti − corr, per seed (95 % "
+             "across episodes) | anti − corr, across seeds (95 %) | sampled chunk error, primary | removed | swapped "
+             "| other episode | EPE t-8 px |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for row in ROWS:
+        rs = sorted((d for d in with_anti if d["row"] == row), key=lambda r: r["seed"])
+        if not rs:
+            continue
+        sides = {"c": rs, "a": [{**r, **r[ANTI]} for r in rs]}  # the anticorrelated measures in place
+
+        def both(f):
+            return f"{f(sides['c'])} → {f(sides['a'])}"
+
+        def excess(side):
+            means = [e[0] for e in (bound_excess(r["heldout"]) for r in side) if e is not None]
+            return "{:+.4f} ± {:.4f}".format(*t_interval(means)) if len(means) > 1 else \
+                (f"{means[0]:+.4f}" if means else "–")
+
+        def split_of(key):
+            return lambda side: interval([primary_split(r["heldout"])[key] for r in side])
+
+        def diag(c):
+            return lambda side: pct([r["diagnose"][c]["rel"] for r in side if c in r["diagnose"]])
+
+        def epe(side):
+            e = [r["flow_epe"] for r in side if r["flow_epe"]]
+            return f"{np.mean([x[next(iter(x))]['model'] for x in e]):.1f}" if e else "–"
+
+        changes = [flip_change(r) for r in rs]
+        per = " / ".join(f"{m:+.4f} ± {h:.4f}" for m, h in changes)
+        across = "{:+.4f} ± {:.4f}".format(*t_interval([m for m, _ in changes])) if len(changes) > 1 else "–"
+        lines.append(
+            f"| {row} | {len(rs)} | {both(split_of('flow_matching_loss'))} | {both(excess)} | {per} | {across} | "
+            f"{both(split_of('sampled_error'))} | "
+            f"{both(diag('removed'))} | {both(diag('swapped'))} | {both(diag('other_episode'))} | {both(epe)} |")
+    return lines
 
 
 def precision_table(done: list[dict], oracle: dict | None) -> list[str]:
@@ -753,13 +860,16 @@ def prepare_data(root: Path, a) -> None:
     from lerobot_temporalflow.sim.so101_sweep import (check_recording, label_sweep_dataset, record_sweep_dataset,
                                                       single_frame_bound)
 
-    for name, n, seed in (("train", a.episodes, a.data_seed), ("heldout", a.heldout_episodes, a.data_seed + 1)):
+    for name, n, seed, distractor in recordings(a):
         ds = root / "data" / name
         if not (ds / "temporal_flow").is_dir():
-            print(record_sweep_dataset(ds, n, seed, overwrite=True, progress=not a.quiet), flush=True)
+            t = time.perf_counter()
+            print(record_sweep_dataset(ds, n, seed, overwrite=True, progress=not a.quiet, distractor=distractor),
+                  flush=True)
             print(label_sweep_dataset(ds, num_workers=1, progress=not a.quiet), flush=True)
-        try:  # the episodes asked for, not whatever an earlier run of another --episodes left there
-            check_recording(ds, n, seed)
+            print(f"{name}: recorded and labelled in {time.perf_counter() - t:.0f} s", flush=True)
+        try:  # the episodes (and the spinner) asked for, not whatever an earlier run of other options left there
+            check_recording(ds, n, seed, distractor)
         except (ValueError, FileNotFoundError) as err:
             raise SystemExit(f"--out {root}: {err}") from None
     proof = root / "data" / "single_frame_bound.json"
@@ -804,6 +914,12 @@ def main(argv=None):
                    help="fine-tune every row-seed from this single-frame checkpoint (--policy.init_from_pi05; "
                         "'{seed}' in it becomes the seed), e.g. OUT/runs/pi05/seed{seed}/train/checkpoints/last/"
                         "pretrained_model")
+    p.add_argument("--distractor", action="store_true",
+                   help="issue 32's third regime: a spinner in the head camera turning with the pan in the training "
+                        "and held-out episodes, and the held-out episodes again with it turning against the pan "
+                        "(both measured; the table sets them side by side)")
+    p.add_argument("--record-only", action="store_true",
+                   help="record and label the recordings (and the single-frame proof), and stop")
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--nice", type=int, default=10)
     p.add_argument("--quiet", action="store_true")
@@ -837,6 +953,8 @@ def main(argv=None):
         return [eval_settings(root, row, seed, a, names) for row in a.rows for seed in seeds]
     if not a.train_only:
         prepare_data(root, a)
+        if a.record_only:
+            return None
     elif not (root / "data" / "train" / "temporal_flow").is_dir():
         raise SystemExit(f"--train-only: no labelled training recording at {root / 'data' / 'train'} yet")
     order = [(row, seed) for seed in seeds for row in a.rows]  # every row's seed 0 first
