@@ -5,7 +5,7 @@
 smaller sizes: LeRobot reads the Gemma widths from ``get_gemma_config`` and hard-codes the So400m vision tower and
 the 257k vocabulary into the HF configs it hands to ``PaliGemmaForConditionalGenerationWithPiGemma`` /
 ``PiGemmaForCausalLM`` (``PaliGemmaWithExpertModel.__init__``). ``sized_pi05`` substitutes exactly those three names
-of ``modeling_pi05`` while a model is built, so every attribute a LeRobot release adds to its constructors
+of ``modeling_pi05`` while a model is built (rows of lerobot_glue's table), so every attribute a LeRobot release adds to its constructors
 (``precision``, ``fp32_joint_attention``, MEM's ``proprio_history_proj`` ...) is set by LeRobot's own code. This
 module is the one place that touches pi05's construction internals: a port to a new LeRobot release starts here.
 
@@ -16,12 +16,13 @@ expert; every preset keeps that (8 heads, as pi05).
 from __future__ import annotations
 
 import contextlib
-import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 
 from lerobot.policies.pi05 import modeling_pi05
 from lerobot.policies.pi05.modeling_pi05 import GemmaConfig
+
+from . import lerobot_glue
 
 PI05_VOCAB_SIZE = 257152  # hard-coded in modeling_pi05.PaliGemmaWithExpertModel.__init__
 
@@ -67,9 +68,6 @@ def backbone_size(model_size: str, paligemma_variant: str, action_expert_variant
     raise ValueError(f"model_size={model_size!r}: expected full, small or tiny")
 
 
-_CONSTRUCTION_LOCK = threading.Lock()  # the substitution is module-global: one sized build at a time
-
-
 @contextlib.contextmanager
 def sized_pi05(model_size: str, paligemma_variant: str, action_expert_variant: str) -> Iterator[BackboneSize]:
     """Within this context ``PI05Pytorch(config)`` (or any subclass) builds the ``model_size`` backbone."""
@@ -107,13 +105,9 @@ def sized_pi05(model_size: str, paligemma_variant: str, action_expert_variant: s
         config.vocab_size = size.vocab_size  # the expert's embedding is dropped (embed_tokens = None) anyway
         return real_expert(config=config)
 
-    with _CONSTRUCTION_LOCK:
-        modeling_pi05.get_gemma_config = get_gemma_config
-        modeling_pi05.PaliGemmaForConditionalGenerationWithPiGemma = build_vlm
-        modeling_pi05.PiGemmaForCausalLM = build_expert
-        try:
-            yield size
-        finally:
-            modeling_pi05.get_gemma_config = real_gemma_config
-            modeling_pi05.PaliGemmaForConditionalGenerationWithPiGemma = real_vlm
-            modeling_pi05.PiGemmaForCausalLM = real_expert
+    with lerobot_glue.substituted("lerobot.policies.pi05.modeling_pi05", {
+        "get_gemma_config": get_gemma_config,
+        "PaliGemmaForConditionalGenerationWithPiGemma": build_vlm,
+        "PiGemmaForCausalLM": build_expert,
+    }):
+        yield size

@@ -38,12 +38,12 @@ def config_error_in(exc: BaseException):
 
 
 def install() -> None:
-    import draccus
+    from . import lerobot_glue
 
-    if getattr(draccus, "_temporalflow_hooks", False):
-        return
-    original = draccus.parse
+    lerobot_glue.substitute("draccus", "parse", _one_line_config_errors)
 
+
+def _one_line_config_errors(original):
     @functools.wraps(original)
     def parse(*args, **kwargs):
         try:
@@ -56,5 +56,4 @@ def install() -> None:
                 raise
             raise ConfigDecodingError((), str(error)) from error
 
-    draccus.parse = parse
-    draccus._temporalflow_hooks = True
+    return parse

@@ -21,17 +21,14 @@ module's globals by ``make_dataset`` and ``make_train_eval_datasets``; ``lerobot
 - ``make_train_eval_datasets``: with ``--dataset.eval_split`` > 0 LeRobot builds the train and eval splits as new
   LeRobotDatasets (not through ``make_dataset``); the labels join both, as they joined the full dataset.
 
-Other configs pass through untouched. Installed once, when the plugin is imported.
+Other configs pass through untouched. Installed once, when the plugin is imported (rows of lerobot_glue's table).
 """
 
 from __future__ import annotations
 
 import functools
 import json
-import sys
 
-import lerobot.datasets as lerobot_datasets
-import lerobot.datasets.factory as dataset_factory
 
 # torchvision / LeRobot transform types that leave pixel positions where they were.
 PHOTOMETRIC_TRANSFORMS = frozenset(
@@ -134,18 +131,26 @@ def join_labels(cfg, dataset):
 
 
 def install() -> None:
-    if getattr(dataset_factory, "_temporalflow_hooks", False):
-        return
-    original_resolve = dataset_factory.resolve_delta_timestamps
-    original_make_dataset = dataset_factory.make_dataset
-    original_train_eval = dataset_factory.make_train_eval_datasets
+    """lerobot-train's dataset construction, through lerobot_glue's table (the package re-exports and lerobot_train's
+    own ``from lerobot.datasets import make_train_eval_datasets`` binding included)."""
+    from . import lerobot_glue
 
+    lerobot_glue.substitute("lerobot.datasets.factory", "resolve_delta_timestamps", _history_offsets)
+    lerobot_glue.substitute("lerobot.datasets.factory", "make_dataset", _checked_and_labelled)
+    lerobot_glue.substitute("lerobot.datasets.factory", "make_train_eval_datasets", _labelled_splits)
+
+
+def _history_offsets(original_resolve):
     @functools.wraps(original_resolve)
     def resolve_delta_timestamps(cfg, ds_meta, rename_map=None):
         if _is_temporalflow(cfg) and not cfg.uses_memory:
             return history_delta_timestamps(cfg, ds_meta, rename_map)
         return original_resolve(cfg, ds_meta, rename_map)
 
+    return resolve_delta_timestamps
+
+
+def _checked_and_labelled(original_make_dataset):
     @functools.wraps(original_make_dataset)
     def make_dataset(cfg):
         if not _is_temporalflow(getattr(cfg, "policy", None)):
@@ -155,6 +160,10 @@ def install() -> None:
         check_dataset_prompts(cfg.policy, dataset.meta, cfg.rename_map)
         return join_labels(cfg, dataset)
 
+    return make_dataset
+
+
+def _labelled_splits(original_train_eval):
     @functools.wraps(original_train_eval)
     def make_train_eval_datasets(cfg):
         train, evaluation = original_train_eval(cfg)  # its make_dataset is the hook above
@@ -162,16 +171,4 @@ def install() -> None:
             return train, evaluation  # no split: `train` is make_dataset's, labels joined
         return join_labels(cfg, train), (None if evaluation is None else join_labels(cfg, evaluation))
 
-    dataset_factory.resolve_delta_timestamps = resolve_delta_timestamps
-    dataset_factory.make_dataset = make_dataset
-    dataset_factory.make_train_eval_datasets = make_train_eval_datasets
-    # The package re-exports the names; user scripts that import them from `lerobot.datasets` get the same rules.
-    lerobot_datasets.resolve_delta_timestamps = resolve_delta_timestamps
-    lerobot_datasets.make_dataset = make_dataset
-    lerobot_datasets.make_train_eval_datasets = make_train_eval_datasets
-    # lerobot-train imports make_train_eval_datasets by name (`from lerobot.datasets import ...`) before LeRobot's
-    # parser registers the plugin, so its own binding is replaced too (as eval_hooks does for lerobot_eval).
-    train_script = sys.modules.get("lerobot.scripts.lerobot_train")
-    if train_script is not None:
-        train_script.make_train_eval_datasets = make_train_eval_datasets
-    dataset_factory._temporalflow_hooks = True
+    return make_train_eval_datasets

@@ -9,14 +9,13 @@ Before that, the config's history_fps must be the one saved in the checkpoint's 
 offsets were trained on (``check_history_fps_is_the_checkpoints``).
 Installed once, when the plugin is imported (``plugin.register``), on ``lerobot.policies.factory``, the
 ``lerobot.policies`` re-export and an already imported ``lerobot.scripts.lerobot_eval`` (its ``from ... import``
-bound the name before plugins load).
+bound the name before plugins load): lerobot_glue's table.
 """
 
 from __future__ import annotations
 
 import functools
 import json
-import sys
 from pathlib import Path
 
 
@@ -32,13 +31,12 @@ def saved_config(pretrained_path, revision=None) -> tuple[dict, str]:
 
 
 def install() -> None:
-    import lerobot.policies as lerobot_policies
-    import lerobot.policies.factory as policy_factory
+    from . import lerobot_glue
 
-    if getattr(policy_factory, "_temporalflow_hooks", False):
-        return
-    original = policy_factory.make_policy
+    lerobot_glue.substitute("lerobot.policies.factory", "make_policy", _rate_checked)
 
+
+def _rate_checked(original):
     @functools.wraps(original)
     def make_policy(cfg, *args, **kwargs):
         from .configuration_temporalflow import TemporalFlowConfig
@@ -51,9 +49,4 @@ def install() -> None:
             cfg.check_control_rate(env_cfg.fps, f"--env.type={env_cfg.type} (env fps)")
         return original(cfg, *args, **kwargs)
 
-    policy_factory.make_policy = make_policy
-    lerobot_policies.make_policy = make_policy
-    eval_script = sys.modules.get("lerobot.scripts.lerobot_eval")
-    if eval_script is not None and getattr(eval_script, "make_policy", None) is original:
-        eval_script.make_policy = make_policy
-    policy_factory._temporalflow_hooks = True
+    return make_policy

@@ -76,12 +76,12 @@ def card_section(cfg) -> str:
 
 
 def install() -> None:
-    import lerobot.common.train_utils as train_utils
+    from . import lerobot_glue
 
-    if getattr(train_utils, "_temporalflow_card", False):
-        return
-    original = train_utils.generate_model_card
+    lerobot_glue.substitute("lerobot.common.train_utils", "generate_model_card", _with_temporalflow_section)
 
+
+def _with_temporalflow_section(original):
     @functools.wraps(original)
     def generate_model_card(model_cfg, cfg=None, dataset_meta=None):
         from .configuration_temporalflow import TemporalFlowConfig
@@ -92,5 +92,4 @@ def install() -> None:
             card.text = f"{head.rstrip()}\n\n{card_section(model_cfg)}\n{sep.lstrip()}{rest}"
         return card
 
-    train_utils.generate_model_card = generate_model_card
-    train_utils._temporalflow_card = True
+    return generate_model_card

@@ -21,6 +21,7 @@ from transformers import DynamicCache
 from torch import Tensor, nn
 
 from .backbone import sized_pi05
+from .lerobot_glue import use_attention_kernel
 from .temporal import FlowDecoder, TemporalTokens, TokenGroup, build_attention_mask, build_cross_mask
 from .temporal.attention_layout import TokenLayout
 from .temporal.attention_kernels import KERNEL_NAME, KERNELS, joint_attention
@@ -314,7 +315,7 @@ class TemporalFlowPytorch(PI05Pytorch):
         plan = self.sequence.kernel_plan(pass_name, embs.device)
         language_model = self.paligemma_with_expert.paligemma.model.language_model
         # pi05 sets "eager" here (modeling_pi05.py sample_actions); the plan-aware kernel is eager without a plan.
-        language_model.config._attn_implementation = KERNEL_NAME  # noqa: SLF001
+        use_attention_kernel(language_model.config, KERNEL_NAME)
         out = language_model.forward(
             inputs_embeds=embs,
             attention_mask=self.attention_mask_4d(plan, row_groups, row_pads, col_groups, col_pads),
@@ -487,7 +488,7 @@ class TemporalFlowPytorch(PI05Pytorch):
         std_columns = self.sequence.std_columns(prefix_groups)[None]  # (1, P): P_std's columns, in any column order
         position_ids = self.action_positions(torch.sum(prefix_pad_masks & std_columns, dim=-1)[:, None], suffix_len)
         expert = self.paligemma_with_expert.gemma_expert.model
-        expert.config._attn_implementation = KERNEL_NAME  # noqa: SLF001
+        use_attention_kernel(expert.config, KERNEL_NAME)
         # PaliGemmaWithExpertModel.forward's suffix-only call, one level down so the plan goes with it (block_plan):
         # actions never read V8/V15 (the plan's columns, or the dense mask)
         out = expert.forward(

@@ -303,7 +303,8 @@ def _rollout_remote_engine(*args, **kwargs) -> RemoteInferenceEngine:
 
 def install_rollout_hook() -> None:
     """Idempotent; done when a TemporalFlowRemoteConfig is built (lerobot.rollout is not imported before)."""
-    from lerobot.rollout import context
+    from .. import lerobot_glue
 
-    context.RemoteClient = _RolloutRemoteClient
-    context.RemoteInferenceEngine = _rollout_remote_engine
+    lerobot_glue.substitute("lerobot.rollout.context", "RemoteClient", lambda upstream: _RolloutRemoteClient)
+    lerobot_glue.substitute("lerobot.rollout.context", "RemoteInferenceEngine",
+                            lambda upstream: _rollout_remote_engine)
