@@ -38,6 +38,7 @@ import argparse
 import json
 import math
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -267,6 +268,66 @@ def success_curve(root: Path, row: str, seed: int, a) -> list[dict]:
         kept.parent.mkdir(parents=True, exist_ok=True)
         kept.write_text(json.dumps(curve, indent=1))
     return curve
+
+
+AT_STEP = re.compile(r"_seed\d+_at(\d+)\.json$")  # a kept measure of an earlier checkpoint (offline_at)
+
+
+def offline_at(root: Path, row: str, seed: int, step: int, a) -> dict:
+    """The held-out measures (measure_stage) of a row-seed's saved checkpoint at ``step`` of its training: where the
+    row had got by then, on the same frames and draws as the final measure; kept as <row>_seed<k>_at<step>.json."""
+    run = root / "runs" / row / f"seed{seed}"
+    kept = Path(a.results) / f"{row}_seed{seed}_at{step}.json" if a.results else None
+    if kept is not None and kept.is_file():
+        return json.loads(kept.read_text())
+    ckpt = run / "train" / "checkpoints" / f"{step:06d}" / weights_dir(row)
+    if not ckpt.is_dir():
+        saved = sorted(p.name for p in (run / "train" / "checkpoints").glob("[0-9]*")) \
+            if (run / "train" / "checkpoints").is_dir() else []
+        raise SystemExit(f"{row} seed {seed}: no checkpoint at step {step} under {run / 'train' / 'checkpoints'} "
+                         f"(saved: {', '.join(saved) or 'none'}; every --save-every steps)")
+    heldout = measure_stage(run / f"at{step}", ckpt, root / "data" / "heldout", a)
+    init = init_checkpoint(a, seed)
+    result = {"row": row, "seed": seed, "steps": step, "trained_steps": a.steps, "batch_size": a.batch_size,
+              "init_from": None if init is None else str(init), "heldout": heldout}
+    if kept is not None:
+        kept.parent.mkdir(parents=True, exist_ok=True)
+        kept.write_text(json.dumps(result, indent=1))
+    excess = bound_excess(heldout)
+    fm = primary_split(heldout)["flow_matching_loss"]
+    against = "" if excess is None else f", minus the bound {excess[0]:+.4f} ± {excess[1]:.4f}"
+    print(f"{row} seed {seed} step {step}: flow-matching loss primary {fm:.4f}{against}", flush=True)
+    return result
+
+
+def earlier_checkpoints_table(results: Path | None) -> list[str]:
+    """The rows at earlier checkpoints (--offline-at): the primary flow-matching loss minus the bound across seeds,
+    and the paired comparisons, per step."""
+    if results is None or not Path(results).is_dir():
+        return []
+    kept = [json.loads(p.read_text()) for p in sorted(Path(results).glob("*_seed*_at*.json")) if AT_STEP.search(p.name)]
+    if not kept:
+        return []
+    lines = ["", "At earlier checkpoints of the same trainings (`--offline-at`; the same held-out frames and draws):",
+             "", "| step | row | seeds | FM loss, primary | minus the bound, across seeds (95 %) |",
+             "|---|---|---|---|---|"]
+    steps = sorted({d["steps"] for d in kept})
+    for step in steps:
+        for row in ROWS:
+            rs = sorted((d for d in kept if d["steps"] == step and d["row"] == row), key=lambda r: r["seed"])
+            if not rs:
+                continue
+            means = [e[0] for e in (bound_excess(r["heldout"]) for r in rs) if e is not None]
+            across = "{:+.4f} ± {:.4f}".format(*t_interval(means)) if len(means) > 1 else \
+                ("–" if not means else f"{means[0]:+.4f}")
+            lines.append(f"| {step} | {row} | {len(rs)} | "
+                         f"{interval([primary_split(r['heldout'])['flow_matching_loss'] for r in rs])} | {across} |")
+    for step in steps:
+        at = [d for d in kept if d["steps"] == step]
+        compared = comparison_table(at)
+        if compared:
+            lines += ["", f"Paired by seed and frame at step {step}:", "", compared]
+    return lines
 
 
 def refresh_replans(root: Path, a) -> None:
@@ -572,7 +633,7 @@ def table(root: Path, results: Path | None = None) -> str:
     oracle = [p for p in (root / "data" / ORACLE_RESULT,) if p.is_file()]
     if results is not None and Path(results).is_dir():  # kept results of other machines / sessions
         paths += sorted(p for p in Path(results).glob("*_seed*.json")  # after the local ones: the kept record wins
-                        if not p.name.endswith(("_curve.json", "_settings.json")))
+                        if not p.name.endswith(("_curve.json", "_settings.json")) and not AT_STEP.search(p.name))
         oracle += [p for p in (Path(results) / ORACLE_RESULT,) if p.is_file()]
     found = {}  # (row, seed) -> (result, the file it came from)
     for p in paths:
@@ -655,6 +716,7 @@ def table(root: Path, results: Path | None = None) -> str:
     compared = comparison_table(done)
     if compared:
         lines += ["", "Paired by seed and frame (the same noise and time per frame in every row):", "", compared]
+    lines += earlier_checkpoints_table(results)
     curves = sorted(Path(results).glob("*_seed*_curve.json")) if results is not None and Path(results).is_dir() else []
     if curves:
         loaded = {p.name[: -len("_curve.json")]: json.loads(p.read_text()) for p in curves}
@@ -800,8 +862,7 @@ def picture(root: Path, out_png: Path, rows=("pi05", "queries_l1"), seed: int = 
     models = {row: load(root / "runs" / row / f"seed{seed}" / "train" / "checkpoints" / "last" / "pretrained_model",
                         heldout) for row in rows}
     hist_row = next(r for r in rows if models[r][0].config.uses_history)
-    policy_h, _, ds_h, labels, _ = models[hist_row]
-    policy_h.label_lookup = labels  # the sidecar: the picture draws the prediction on the label's valid patches
+    policy_h, _, ds_h, _, _ = models[hist_row]  # ds_h's items carry the labels (the training join)
     cam = policy_h.config.history_camera
     hf = ds_h.hf_dataset.with_format("numpy")
     episode = np.asarray(hf["episode_index"]).reshape(-1)
@@ -926,6 +987,9 @@ def main(argv=None):
     p.add_argument("--table", action="store_true", help="print the table of finished row-seeds and stop")
     p.add_argument("--replans", action="store_true",
                    help="re-read the kept rollout logs of finished row-seeds (and the oracle's) at the replans, and stop")
+    p.add_argument("--offline-at", type=int, nargs="+", default=None, metavar="STEP",
+                   help="the held-out measures of the saved checkpoints at these steps of the trained --rows / seeds "
+                        "(kept as <row>_seed<k>_at<step>.json; the table shows them per step), and stop")
     p.add_argument("--curve", action="store_true",
                    help="closed-loop success of every saved checkpoint of the trained --rows / seeds, and stop")
     p.add_argument("--eval-settings", nargs="*", choices=list(EVAL_SETTINGS), default=None, metavar="SETTING",
@@ -948,6 +1012,8 @@ def main(argv=None):
         return refresh_replans(root, a)
     if a.curve:
         return [success_curve(root, row, seed, a) for row in a.rows for seed in seeds]
+    if a.offline_at is not None:
+        return [offline_at(root, row, seed, step, a) for step in a.offline_at for seed in seeds for row in a.rows]
     if a.eval_settings is not None:
         names = a.eval_settings or list(EVAL_SETTINGS)
         return [eval_settings(root, row, seed, a, names) for row in a.rows for seed in seeds]

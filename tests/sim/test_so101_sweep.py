@@ -310,8 +310,20 @@ def test_experiment_runs_every_stage_and_resumes_a_killed_training(tmp_path):
     # the backbone from the single-frame checkpoint; only the temporal pathway (tokens, queries, decoders) fresh
     assert re.search(r"init_from_pi05=\S+/pi05/seed0/\S+: backbone loaded; 23 new temporal parameters start fresh: "
                      r"\['model\.temporal\.tokens\.frame_embed'", log), log[-3000:]
+    # where the rows had got by an earlier checkpoint (issue 32: does the flow term get the queries there sooner?)
+    res = subprocess.run([*base, "--rows", "pi05", "queries_l1", "--offline-at", "2"], env=_env(), capture_output=True,
+                         text=True, timeout=900, cwd=tmp_path)
+    assert res.returncode == 0, (res.stdout + res.stderr)[-4000:]
+    at2 = json.loads((tmp_path / "kept" / "queries_l1_seed0_at2.json").read_text())
+    assert at2["steps"] == 2 and at2["trained_steps"] == 4 and at2["heldout"]["primary"]["frames"] == 152
+    assert at2["heldout"]["per_frame"]["flow_matching_loss"] != done["heldout"]["per_frame"]["flow_matching_loss"]
+    res = subprocess.run([*base, "--rows", "pi05", "--offline-at", "3"], env=_env(), capture_output=True,
+                         text=True, timeout=300, cwd=tmp_path)
+    assert res.returncode != 0 and "no checkpoint at step 3" in res.stderr and "000002, 000004" in res.stderr
     res = subprocess.run([*cmd[:2], f"--out={out}", "--table", f"--results={tmp_path / 'kept'}"],
                          env=_env(), capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert "At earlier checkpoints" in res.stdout and "| 2 | queries_l1 | 1 |" in res.stdout, res.stdout
+    assert "Paired by seed and frame at step 2:" in res.stdout and "| queries_l1 − pi05 | 1 |" in res.stdout
     assert "| queries_l1_seed0 | replan_every_4 | 0/1 |" in res.stdout or "| queries_l1_seed0 | replan_every_4 | 1/1 |" \
         in res.stdout, res.stdout
     assert "| queries_l1_ema_seed0 |" in res.stdout and "Closed-loop precision" in res.stdout, res.stdout
