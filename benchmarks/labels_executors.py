@@ -28,7 +28,7 @@ sys.path.insert(0, str(REPO))
 from lerobot_temporalflow.data.datatrove_executor import label_with_datatrove  # noqa: E402
 from lerobot_temporalflow.data.label_store import LabelStore  # noqa: E402
 from lerobot_temporalflow.data.labelling import label_dataset  # noqa: E402
-from tests.data.data_fixtures import LIBERO_YAML, make_libero_like_dataset  # noqa: E402
+from lerobot_temporalflow.data.synthetic import LIBERO_YAML, make_libero_like_dataset  # noqa: E402
 
 
 def main():

@@ -42,7 +42,7 @@ def train_cmd(root, repo_id, camera, out, *, nproc, batch, steps, seed=1000, ext
 
 def sweep(out: Path):
     from lerobot_temporalflow.data.labelling import label_dataset
-    from tests.data.data_fixtures import LIBERO_YAML, make_libero_like_dataset
+    from lerobot_temporalflow.data.synthetic import LIBERO_YAML, make_libero_like_dataset
 
     root = out / "libero_tiny"
     if not (root / "temporal_flow" / "manifest.json").is_file():
@@ -77,11 +77,11 @@ def sweep(out: Path):
 
 
 def agreement(out: Path, steps: int = 20, lr: float = 1e-3):
-    from tests.policy.tiny import make_dataset
+    from lerobot_temporalflow.data.synthetic import make_toy_dataset
 
     root = out / "tiny"
     if not (root / "meta" / "info.json").is_file():
-        make_dataset(root)
+        make_toy_dataset(root)
     cam = "observation.images.head"
     runs = {"1proc": dict(nproc=1, batch=4, seed=1000), "2proc": dict(nproc=2, batch=2, seed=1000),
             "1proc_seed1001": dict(nproc=1, batch=4, seed=1001)}

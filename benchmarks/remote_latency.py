@@ -2,7 +2,7 @@
 the first chunk after a server restart. Ratios, measured in one run.
 
 Two ``lerobot-temporalflow-serve`` processes run side by side on the same checkpoint (history_mode=queries with
-t-15/t-8, the toy robot's contract of tests/inference/test_remote.py): one on ``tcp/127.0.0.1``, one on
+t-15/t-8, the toy robot's contract of lerobot_temporalflow.inference.loopback): one on ``tcp/127.0.0.1``, one on
 ``tls/127.0.0.1`` with mutual TLS (certificates from ``lerobot_temporalflow.inference.certs``). The robot side is
 ``temporalflow_remote``'s engine, streaming the same episode at 5 Hz. Episodes alternate TCP, TLS, TCP, TLS ... so a
 drifting machine load falls on both alike. Measured per chunk:
@@ -19,7 +19,8 @@ first chunk, next to the same for the first start.
     python benchmarks/remote_latency.py --model-size tiny
     python benchmarks/remote_latency.py --model-size small --episodes 4
 
-Needs this checkout (it builds the tiny dataset of tests/policy/tiny.py) and nothing else: CPU, loopback, offline.
+Needs the plugin installed (it builds the toy dataset of lerobot_temporalflow.data.synthetic) and nothing else:
+CPU, loopback, offline.
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ def median_ms(xs) -> float:
 def episode(endpoint: str, tls, frames, warmup: int) -> tuple[list[float], list[float]]:
     """One episode through the engine; the round trip of every chunk after the first `warmup`, and the server's own
     time on it (LeRobot's server_durations: the policy worker)."""
-    from tests.inference.test_remote_tls import engine_for, run_episode
+    from lerobot_temporalflow.inference.loopback import engine_for, run_episode
 
     engine = engine_for(endpoint, tls)
     times, server, infer = [], [], engine.client.infer
@@ -68,10 +69,10 @@ def episode(endpoint: str, tls, frames, warmup: int) -> tuple[list[float], list[
 
 def restart_timings(argv, log: Path, endpoint: str, frames) -> dict[str, float]:
     """Seconds from starting the server to ready, to an admitted session, to the first chunk."""
-    from tests.inference.test_remote_tls import Launched, engine_for, run_episode
+    from lerobot_temporalflow.inference.loopback import ServerProcess, engine_for, run_episode
 
     t0 = time.monotonic()
-    srv = Launched(argv, log, endpoint).wait_ready()
+    srv = ServerProcess(argv, log, endpoint).wait_ready()
     ready = time.monotonic() - t0
     try:
         engine = engine_for(endpoint, None)
@@ -105,13 +106,12 @@ def main(argv=None) -> None:
     from lerobot.inference import ObservationSnapshot
 
     from lerobot_temporalflow.inference import certs
-    from tests.inference.test_remote import BIN, free_port, history_of, local_runner, save_checkpoint, scene_frame, \
-        scene_steps, server_args
-    from tests.inference.test_remote_tls import Launched, robot_tls, tls_server_args
-    from tests.policy.tiny import make_dataset
+    from lerobot_temporalflow.data.synthetic import make_toy_dataset
+    from lerobot_temporalflow.inference.loopback import BIN, ServerProcess, free_port, history_of, local_runner, \
+        robot_tls, save_checkpoint, scene_frame, scene_steps, server_args, tls_server_args
 
     tmp = Path(tempfile.mkdtemp(prefix="remote_latency_"))
-    ds = make_dataset(tmp / "ds")
+    ds = make_toy_dataset(tmp / "ds")
     ckpt = save_checkpoint(ds.meta, tmp / "ckpt", model_size=a.model_size)
     lab = tmp / "certs"
     certs.make_lab(lab, ["127.0.0.1"], ["robot"])
@@ -133,8 +133,8 @@ def main(argv=None) -> None:
     tcp_argv = [str(BIN / "lerobot-temporalflow-serve"), *server_args(ckpt, tcp_port)]
     tls_argv = [str(BIN / "lerobot-temporalflow-serve"), *tls_server_args(ckpt, lab, tls_port)]
     t0 = time.monotonic()
-    tcp = Launched(tcp_argv, tmp / "tcp.log", f"tcp/127.0.0.1:{tcp_port}")
-    tls = Launched(tls_argv, tmp / "tls.log", f"tls/127.0.0.1:{tls_port}")
+    tcp = ServerProcess(tcp_argv, tmp / "tcp.log", f"tcp/127.0.0.1:{tcp_port}")
+    tls = ServerProcess(tls_argv, tmp / "tls.log", f"tls/127.0.0.1:{tls_port}")
     try:
         tcp.wait_ready()
         tls.wait_ready()

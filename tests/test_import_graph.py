@@ -154,3 +154,36 @@ def test_the_model_imports_nothing_from_data():
     reached = sorted(m for m in _reachable(edges, model) if m == data or m.startswith(data + "."))
     paths = {m: next(src for src in sorted(model) if m in _reachable(edges, [src])) for m in reached}
     assert not reached, "the model reaches data/: " + ", ".join(f"{m} (from {src})" for m, src in paths.items())
+
+
+BENCHMARKS = ROOT.parent / "benchmarks"
+
+
+def _imported_roots(path: Path) -> set[str]:
+    """The top-level names `path` imports (`import a.b` and `from a.b import c` both give `a`; relative imports
+    none), at module level and inside functions."""
+    roots = set()
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.Import):
+            roots.update(alias.name.split(".")[0] for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+            roots.add(node.module.split(".")[0])
+    return roots
+
+
+def test_the_import_reader_sees_lazy_test_imports(tmp_path):
+    bench = tmp_path / "b.py"
+    bench.write_text("import os\ndef f():\n    from tests.policy.tiny import make_dataset\n    import tests.x\n")
+    assert _imported_roots(bench) == {"os", "tests"}
+
+
+def test_no_benchmark_imports_the_tests():
+    """What a benchmark builds (the toy and LIBERO-like datasets, the loopback server and robot) comes from the
+    package (data/synthetic.py, inference/loopback.py), never from tests/; nor does any benchmark run a test module
+    (`python -m tests...`)."""
+    files = sorted(BENCHMARKS.glob("*.py"))
+    assert files, BENCHMARKS
+    importers = [str(p.relative_to(BENCHMARKS.parent)) for p in files if "tests" in _imported_roots(p)]
+    runners = [str(p.relative_to(BENCHMARKS.parent)) for p in sorted(BENCHMARKS.iterdir())
+               if p.is_file() and "-m tests." in p.read_text(errors="replace")]
+    assert not importers and not runners, f"benchmarks that import tests/: {importers + runners}"

@@ -1,7 +1,7 @@
 import shutil
 
 import pytest
-from data_fixtures import LIBERO_YAML, make_libero_like_dataset
+from lerobot_temporalflow.data.synthetic import LIBERO_YAML, make_libero_like_dataset
 
 
 @pytest.fixture(scope="session")

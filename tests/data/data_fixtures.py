@@ -1,4 +1,5 @@
-"""Shared builders for the data tests: a tiny LIBERO-like LeRobotDataset."""
+"""Shared helpers for the data tests: loading and editing the LIBERO-like dataset (which is built by
+lerobot_temporalflow.data.synthetic.make_libero_like_dataset), and watching the labeller's worker processes."""
 
 import os
 import signal
@@ -8,45 +9,6 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[2]
-LIBERO_YAML = REPO / "configs" / "embodiments" / "libero_panda_agentview.yaml"
-PANDA_HOME = np.array([0, -0.161, 0.0, -2.445, 0.0, 2.227, np.pi / 4])
-EPISODE_LENGTHS = (30, 22, 26)
-
-
-def make_libero_like_dataset(root: Path, lengths=EPISODE_LENGTHS, seed=0, cameras_before=()):
-    """A tiny LeRobot v3 dataset with the columns the LIBERO embodiment reads (random-walk arm joints, gripper
-    qpos in observation.state[6:8]) and a 256x256 image camera (blank: labels never read pixels). `cameras_before`:
-    more (32x32 blank) cameras, ahead of it in the features."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    extra = {k: {"dtype": "image", "shape": (32, 32, 3), "names": ["height", "width", "channels"]} for k in cameras_before}
-    features = {
-        **extra,
-        "observation.images.image": {"dtype": "image", "shape": (256, 256, 3), "names": ["height", "width", "channels"]},
-        "observation.state": {"dtype": "float32", "shape": (8,), "names": None},
-        "observation.joint_pos": {"dtype": "float32", "shape": (7,), "names": None},
-        "action": {"dtype": "float32", "shape": (7,), "names": None},
-        # per-frame base->camera (row-major 4x4): here the static agentview pose, to exercise extrinsics_key
-        "labels.T_agentview_from_base": {"dtype": "float32", "shape": (16,), "names": None},
-    }
-    ds = LeRobotDataset.create(repo_id="local/libero_tiny", fps=10, features=features, root=root, use_videos=False)
-    import yaml
-
-    rng = np.random.default_rng(seed)
-    img = np.zeros((256, 256, 3), np.uint8)
-    pose = np.asarray(yaml.safe_load(LIBERO_YAML.read_text())["camera"]["T_cam_from_base"], np.float32).reshape(16)
-    for n in lengths:
-        q = PANDA_HOME + np.cumsum(rng.normal(0, 0.04, (n, 7)), 0)
-        g = np.clip(0.02 + np.cumsum(rng.normal(0, 0.003, n)), 0.0, 0.04)
-        for t in range(n):
-            state = np.r_[np.zeros(6), g[t], -g[t]].astype(np.float32)
-            ds.add_frame({"observation.images.image": img, "observation.state": state,
-                          "observation.joint_pos": q[t].astype(np.float32),
-                          "action": np.zeros(7, np.float32), "labels.T_agentview_from_base": pose, "task": "reach",
-                          **{k: np.zeros((32, 32, 3), np.uint8) for k in cameras_before}})
-        ds.save_episode()
-    ds.finalize()
-    return root
 
 
 def load_dataset(root):

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from data_fixtures import LIBERO_YAML, load_dataset, rewrite_column
+from lerobot_temporalflow.data.synthetic import LIBERO_YAML
+from data_fixtures import load_dataset, rewrite_column
 
 from lerobot_temporalflow.constants import flow_key, flow_mask_key
 from lerobot_temporalflow.data import (

@@ -2,7 +2,7 @@
 
 import numpy as np
 import yaml
-from data_fixtures import LIBERO_YAML
+from lerobot_temporalflow.data.synthetic import LIBERO_YAML
 
 
 def test_summary_warns_when_few_frames_have_a_valid_patch(dataset_copy, tmp_path):

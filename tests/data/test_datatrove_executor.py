@@ -13,7 +13,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from data_fixtures import LIBERO_YAML, kill_first_child, live_processes_named
+from lerobot_temporalflow.data.synthetic import LIBERO_YAML
+from data_fixtures import kill_first_child, live_processes_named
 
 from lerobot_temporalflow.data.datatrove_executor import TASK_COMM, label_with_datatrove
 from lerobot_temporalflow.data.label_store import LabelStore

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 import yaml
-from data_fixtures import LIBERO_YAML
+from lerobot_temporalflow.data.synthetic import LIBERO_YAML
 
 from lerobot_temporalflow.data.embodiment import Embodiment, EmbodimentError
 from lerobot_temporalflow.data.label_store import LabelStore

@@ -11,7 +11,8 @@ import time
 import numpy as np
 import pytest
 import yaml
-from data_fixtures import EPISODE_LENGTHS, LIBERO_YAML, REPO, kill_first_child, rewrite_column
+from lerobot_temporalflow.data.synthetic import EPISODE_LENGTHS, LIBERO_YAML
+from data_fixtures import REPO, kill_first_child, rewrite_column
 
 from lerobot_temporalflow.data.embodiment import Embodiment, EmbodimentError
 from lerobot_temporalflow.data.label_store import LabelStore, read_columns
@@ -169,7 +170,7 @@ def test_bad_embodiment_fields_are_named(tmp_path, edit, match):
 
 
 def test_episode_shorter_than_rho_is_refused_unless_allowed(tmp_path):
-    from data_fixtures import make_libero_like_dataset
+    from lerobot_temporalflow.data.synthetic import make_libero_like_dataset
 
     root = make_libero_like_dataset(tmp_path / "short", lengths=(20, 12))
     with pytest.raises(ValueError, match=r"episode 1 has 12 frames, not more than rho=15"):
@@ -443,7 +444,7 @@ def test_merge_only_flags_matching_the_parts_are_accepted(dataset_copy):
 def test_cli_short_episode_rho_below_its_length_is_labelled_as_documented(tmp_path):
     """Item 13: docs/labelling.md and --help said --allow-short-episodes labels short episodes "all-masked", yet a
     10-frame episode gets rho=8 labels (frames 8, 9): the right behaviour. Docs, help and error now say so."""
-    from data_fixtures import make_libero_like_dataset
+    from lerobot_temporalflow.data.synthetic import make_libero_like_dataset
 
     root = make_libero_like_dataset(tmp_path / "short", lengths=(30, 10))
     res = _cli(root, LIBERO_YAML, "--num-workers", "1", "--no-progress")

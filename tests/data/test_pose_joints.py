@@ -7,7 +7,8 @@ import sys
 import numpy as np
 import pytest
 import yaml
-from data_fixtures import LIBERO_YAML, REPO, make_libero_like_dataset, rewrite_column
+from lerobot_temporalflow.data.synthetic import LIBERO_YAML, make_libero_like_dataset
+from data_fixtures import REPO, rewrite_column
 
 EEF_YAML = REPO / "configs" / "embodiments" / "libero_panda_agentview_eef.yaml"
 T_WORLD_BASE = np.array([-0.66, 0.0, 0.912])  # robot0_base in LIBERO's tabletop scenes (identity rotation)

@@ -16,7 +16,8 @@ from pathlib import Path
 
 import pytest
 import yaml
-from data_fixtures import REPO, make_libero_like_dataset
+from lerobot_temporalflow.data.synthetic import make_libero_like_dataset
+from data_fixtures import REPO
 
 from lerobot_temporalflow import shipped_configs
 from lerobot_temporalflow.data.embodiment import Embodiment, EmbodimentError

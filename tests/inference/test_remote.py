@@ -12,9 +12,7 @@ import os
 import pickle
 import re
 import signal
-import socket
 import subprocess
-import sys
 import threading
 import time
 from dataclasses import asdict, replace
@@ -24,101 +22,28 @@ import numpy as np
 import pytest
 import torch
 
+from lerobot_temporalflow.data.synthetic import HEAD, WRIST
+from lerobot_temporalflow.inference.loopback import (
+    BIN,
+    DEPLOYMENT,
+    ENV,
+    FPS,
+    SEMANTICS,
+    STATE,
+    ServerProcess,
+    action_feature,
+    engine_for,
+    free_port,
+    history_of,
+    local_runner,
+    record_requests,
+    save_checkpoint,
+    scene_frame,
+    scene_steps,
+    server_args,
+)
+
 REPO = Path(__file__).resolve().parents[2]
-BIN = Path(sys.executable).parent
-SEMANTICS = "temporalflow_toy-delta-v1"  # the toy env's SimRobot semantics (lerobot/envs/configs.py _gym_settings)
-HEAD, WRIST, STATE = "observation.images.head", "observation.images.wrist", "observation.state"
-STATE_NAMES = tuple(f"state_{i}" for i in range(6))  # SimRobot's names for the toy env
-ACTION_NAMES = tuple(f"command_{i}" for i in range(6))
-DEPLOYMENT = "tf_test"
-FPS = 5  # horizon 16 x 0.2 s: LeRobot refuses a request whose turnaround exceeds it ("Invalid RTC delay")
-ENV = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-       "HF_HUB_OFFLINE": "1"}
-
-
-# Contract ----------------------------------------------------------------------------------------------------
-def robot_features():
-    from lerobot.utils.feature_spec import FeatureSpec
-
-    return (FeatureSpec(HEAD, (60, 80, 3), "uint8", "rgb", (), SEMANTICS),
-            FeatureSpec(WRIST, (32, 32, 3), "uint8", "rgb", (), SEMANTICS),
-            FeatureSpec(STATE, (6,), "float32", "tensor", STATE_NAMES, SEMANTICS))
-
-
-def action_feature():
-    from lerobot.utils.feature_spec import FeatureSpec
-
-    return FeatureSpec("action", (6,), "float32", "tensor", ACTION_NAMES, SEMANTICS)
-
-
-def _spec_json(spec) -> str:
-    import json
-    from dataclasses import asdict
-
-    return json.dumps({k: list(v) if isinstance(v, tuple) else v for k, v in asdict(spec).items()})
-
-
-def server_args(checkpoint, port, *extra) -> list[str]:
-    return [f"--deployment={DEPLOYMENT}", f"--model.repo_or_path={checkpoint}", "--model.device=cpu",
-            f"--semantics={SEMANTICS}", "--features=[" + ",".join(map(_spec_json, robot_features())) + "]",
-            f"--action_feature={_spec_json(action_feature())}", f"--execution.action_fps={FPS}",
-            "--execution.action_deadline_s=60", f"--zenoh.listen_endpoints=[tcp/127.0.0.1:{port}]", *extra]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def save_checkpoint(ds_meta, path: Path, **overrides) -> Path:
-    """A tiny checkpoint trained on the toy robot's joint names (SimRobot's), with deterministic chunks; its history
-    counts ticks of the served rate (the tiny dataset's frames taken as FPS ticks, --policy.history_fps)."""
-    from tests.policy.tiny import make_policy_and_processors
-
-    overrides = {"history_fps": FPS, **overrides}
-    policy, pre, post = make_policy_and_processors(ds_meta, inference_noise_seed=1234, **overrides)
-    policy.config.action_feature_names = list(ACTION_NAMES)
-    policy.save_pretrained(path)
-    pre.save_pretrained(path)
-    post.save_pretrained(path)
-    policy.close()
-    return path
-
-
-class Server:
-    """A server subprocess through a real console script, its log in a file."""
-
-    def __init__(self, exe: str, args: list[str], log: Path, port: int):
-        self.log, self.port, self.endpoint = log, port, f"tcp/127.0.0.1:{port}"
-        self._file = open(log, "w")
-        self.proc = subprocess.Popen([str(BIN / exe), *args], stdout=self._file, stderr=subprocess.STDOUT,
-                                     env=ENV, cwd=log.parent)
-
-    def text(self) -> str:
-        return self.log.read_text(errors="replace")
-
-    def wait_ready(self, timeout=240) -> Server:
-        deadline = time.monotonic() + timeout
-        while "Policy server ready" not in self.text():
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                raise AssertionError(f"server not ready (rc={self.proc.poll()}):\n{self.text()[-4000:]}")
-            time.sleep(0.25)
-        return self
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def stop(self):
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGCONT)
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
-        self._file.close()
 
 
 @pytest.fixture(scope="module")
@@ -130,25 +55,13 @@ def seeded_checkpoint(tiny_dataset, tmp_path_factory):
 def server(seeded_checkpoint, tmp_path_factory):
     """lerobot-temporalflow-serve on a free localhost port; presence grace 3 s (the hostile-session test)."""
     port = free_port()
-    srv = Server("lerobot-temporalflow-serve", server_args(seeded_checkpoint, port, "--execution.idle_timeout_s=3"),
-                 tmp_path_factory.mktemp("server") / "server.log", port)
+    srv = ServerProcess.console_script("lerobot-temporalflow-serve",
+                                       server_args(seeded_checkpoint, port, "--execution.idle_timeout_s=3"),
+                                       tmp_path_factory.mktemp("server") / "server.log", port)
     try:
         yield srv.wait_ready()
     finally:
         srv.stop()
-
-
-def local_runner(checkpoint):
-    """LeRobot's PolicyRunner on `checkpoint` in this process, loaded exactly as the server loads it."""
-    from lerobot.remote_inference import load_deployment
-
-    from lerobot_temporalflow.inference.remote_server import TemporalFlowServerConfig, as_server_config, \
-        declare_history_features
-    import draccus
-
-    cfg = draccus.parse(TemporalFlowServerConfig, args=server_args(checkpoint, free_port()))
-    runner, _ = load_deployment(declare_history_features(as_server_config(cfg)))
-    return runner
 
 
 @pytest.fixture(scope="module")
@@ -156,61 +69,18 @@ def reference_runner(seeded_checkpoint):
     return local_runner(seeded_checkpoint)
 
 
-def remote_config(endpoint: str, **overrides):
-    from lerobot_temporalflow.inference.remote_client import TemporalFlowRemoteConfig
-
-    kw = dict(deployment=DEPLOYMENT, semantics=SEMANTICS, endpoint=endpoint, action_timeout_s=60.0,
-              startup_timeout_s=120.0, max_observation_age_s=60.0, handshake_timeout_s=20.0)
-    kw.update(overrides)
-    return TemporalFlowRemoteConfig(**kw)
-
-
 def connect_with_retry(endpoint: str, timeout=60.0):
     """Our engine, admitted; retries while an earlier (stalled or closing) session still owns the deployment."""
     from lerobot.remote_inference import AdmissionDeniedError
 
-    from lerobot_temporalflow.inference.remote_client import connect_engine
-
     deadline = time.monotonic() + timeout
     while True:
         try:
-            return connect_engine(remote_config(endpoint), features=robot_features(), action_feature=action_feature(),
-                                  action_interval=1 / FPS, task="push the square")
+            return engine_for(endpoint)
         except AdmissionDeniedError:
             if time.monotonic() > deadline:
                 raise
             time.sleep(0.5)
-
-
-# The toy scene, as a robot would stream it ---------------------------------------------------------------------
-def scene_frame(step: int) -> dict[str, np.ndarray]:
-    """The observation at scene step `step` (a square moving right; wrist and state follow the step)."""
-    head = np.zeros((60, 80, 3), np.uint8)
-    x = (step * 3) % 70
-    head[20:30, x:x + 10] = 255
-    head[..., 2] = (step * 7) % 256
-    wrist = np.full((32, 32, 3), (step * 11) % 256, np.uint8)
-    state = np.full(6, step / 40, np.float32)
-    return {HEAD: head, WRIST: wrist, STATE: state}
-
-
-def scene_steps(n_ticks: int) -> list[int]:
-    """Scene step per control tick, with repeated identical ticks (the robot idles: same frame, same state)."""
-    steps, s = [], 0
-    for t in range(n_ticks):
-        steps.append(s)
-        if not (4 <= t < 9 or 30 <= t < 34):  # ticks 5-9 and 31-34 repeat the previous observation exactly
-            s += 1
-    return steps
-
-
-def history_of(frames: list[dict], tick: int, offsets, camera=HEAD) -> dict[str, np.ndarray]:
-    """Ground truth: LeRobotDataset's clamped history of the frame sequence `frames` at index `tick`."""
-    from lerobot_temporalflow.inference.history_wire import history_frame_key, history_pad_key
-
-    out = {history_frame_key(camera, rho): frames[max(tick - rho, 0)][camera] for rho in offsets}
-    out[history_pad_key(camera)] = np.array([tick - rho < 0 for rho in offsets], dtype=bool)
-    return out
 
 
 def reference_chunk(runner, frames, tick, offsets, history_frames=None, history_tick=None) -> torch.Tensor:
@@ -246,21 +116,6 @@ def serve_a_well_behaved_run(engine, frames) -> list[tuple[int, dict, torch.Tens
     finally:
         engine.stop()
     assert records and not engine.failed, engine.failure_traceback
-    return records
-
-
-def record_requests(engine) -> list[tuple[int, dict, torch.Tensor]]:
-    """(tick, features sent, canonical chunk returned) of every exchange, captured at the client."""
-    records = []
-    infer = engine.client.infer
-
-    def recording_infer(request, **kwargs):
-        chunk = infer(request, **kwargs)
-        records.append((engine.tick_of(request.observation.observation_id), dict(request.observation.features),
-                        chunk.canonical_actions.clone()))
-        return chunk
-
-    engine.client.infer = recording_infer
     return records
 
 
@@ -579,7 +434,7 @@ def test_history_none_checkpoint_on_plain_lerobot_policy_server(tiny_dataset, tm
     """history_mode=none is pi05's contract: LeRobot's own server and --inference.type=remote, unchanged."""
     ckpt = save_checkpoint(tiny_dataset.meta, tmp_path / "none", history_mode="none")
     port = free_port()
-    srv = Server("lerobot-policy-server", server_args(ckpt, port), tmp_path / "plain.log", port)
+    srv = ServerProcess.console_script("lerobot-policy-server", server_args(ckpt, port), tmp_path / "plain.log", port)
     try:
         srv.wait_ready()
         rc, log = rollout([*remote_rollout_args(srv.endpoint, "remote"), "--duration=4"], tmp_path)

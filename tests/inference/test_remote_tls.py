@@ -26,28 +26,27 @@ import numpy as np
 import pytest
 import torch
 
-from tests.inference.test_remote import (
+from lerobot_temporalflow.data.synthetic import HEAD
+from lerobot_temporalflow.inference.loopback import (
     BIN,
     DEPLOYMENT,
     ENV,
     FPS,
-    HEAD,
     SEMANTICS,
-    Server,
-    action_feature,
+    ServerProcess,
+    engine_for,
     free_port,
     history_of,
     local_runner,
-    record_requests,
-    reference_chunk,
-    remote_rollout_args,
-    robot_features,
-    rollout,
+    robot_tls,
+    run_episode,
     save_checkpoint,
     scene_frame,
     scene_steps,
     server_args,
+    tls_server_args,
 )
+from tests.inference.test_remote import reference_chunk, remote_rollout_args, rollout
 
 OFFSETS = (15, 8)
 
@@ -290,44 +289,12 @@ def test_robot_config_checks_its_tls_before_connecting(lab):
 
 
 # A TLS server on loopback -----------------------------------------------------------------------------------------
-class Launched(Server):
-    """Server with a full argv (a console script or ``python -c``) and any endpoint."""
-
-    def __init__(self, argv: list[str], log: Path, endpoint: str):
-        self.log, self.endpoint = log, endpoint
-        self._file = open(log, "w")
-        self.proc = subprocess.Popen(argv, stdout=self._file, stderr=subprocess.STDOUT, env=ENV, cwd=log.parent)
-
-
-def tls_server_args(checkpoint, lab: Path, port: int, *extra) -> list[str]:
-    args = [a for a in server_args(checkpoint, port) if not a.startswith("--zenoh")]
-    return [*args, f"--zenoh.listen_endpoints=[tls/127.0.0.1:{port}]", f"--tls.ca={lab / 'ca.pem'}",
-            f"--tls.certificate={lab / 'server.pem'}", f"--tls.private_key={lab / 'server.key'}", *extra]
-
-
-def robot_tls(lab: Path, name: str = "robot", ca: str = "ca.pem"):
-    from lerobot_temporalflow.inference.tls import TLSConfig
-
-    return TLSConfig(ca=str(lab / ca), certificate=str(lab / f"{name}.pem"), private_key=str(lab / f"{name}.key"))
-
-
-def engine_for(endpoint: str, tls=None, **overrides):
-    from lerobot_temporalflow.inference.remote_client import TemporalFlowRemoteConfig, connect_engine
-    from lerobot_temporalflow.inference.tls import TLSConfig
-
-    kw = dict(deployment=DEPLOYMENT, semantics=SEMANTICS, endpoint=endpoint, action_timeout_s=60.0,
-              startup_timeout_s=120.0, max_observation_age_s=60.0, handshake_timeout_s=20.0, tls=tls or TLSConfig())
-    kw.update(overrides)
-    return connect_engine(TemporalFlowRemoteConfig(**kw), features=robot_features(), action_feature=action_feature(),
-                          action_interval=1 / FPS, task="push the square")
-
-
 @pytest.fixture(scope="module")
 def tls_server(checkpoint, lab, tmp_path_factory):
     port = free_port()
-    srv = Launched([str(BIN / "lerobot-temporalflow-serve"),
-                    *tls_server_args(checkpoint, lab, port, "--execution.idle_timeout_s=3")],
-                   tmp_path_factory.mktemp("tls_server") / "server.log", f"tls/127.0.0.1:{port}")
+    srv = ServerProcess([str(BIN / "lerobot-temporalflow-serve"),
+                         *tls_server_args(checkpoint, lab, port, "--execution.idle_timeout_s=3")],
+                        tmp_path_factory.mktemp("tls_server") / "server.log", f"tls/127.0.0.1:{port}")
     try:
         yield srv.wait_ready()
     finally:
@@ -337,32 +304,6 @@ def tls_server(checkpoint, lab, tmp_path_factory):
 @pytest.fixture(scope="module")
 def reference_runner(checkpoint):
     return local_runner(checkpoint)
-
-
-def run_episode(engine, frames, *, on_tick=None, until_failed=False, max_s=None):
-    """The control loop at FPS; returns (tick, features sent, chunk) per exchange and the ticks at which an action
-    was dispatched. until_failed: keep ticking (the last frame repeated) until the engine latches a fault, popping
-    an action at every allowed tick as lerobot-rollout does (so the buffer can run dry); otherwise only while more
-    than one is buffered (test_remote.stream: the robot never starves on a loaded machine)."""
-    records, dispatched = record_requests(engine), []
-    engine.start()
-    engine.resume()
-    t, started = 0, time.monotonic()
-    while True:
-        if t >= len(frames) and not until_failed:
-            break
-        if until_failed and (engine.failed or (max_s and time.monotonic() - started > max_s)):
-            break
-        tick_start = time.monotonic()
-        engine.submit_observation({k: v.copy() for k, v in frames[min(t, len(frames) - 1)].items()})
-        if engine.dispatch_allowed() and (until_failed or engine.runtime.queue.qsize() > 1) and \
-                engine.get_action(None) is not None:
-            dispatched.append(t)
-        if on_tick is not None:
-            on_tick(t)
-        t += 1
-        time.sleep(max(0.0, 1 / FPS - (time.monotonic() - tick_start)))
-    return records, dispatched
 
 
 def assert_chunks_are_the_local_ones(records, frames, reference_runner):
@@ -506,8 +447,8 @@ def test_server_killed_then_restarted_slow(checkpoint, lab, reference_runner, tm
     defaults are test_faults_at_lerobots_defaults_follow_the_turnaround_rule."""
     port = free_port()
     args = tls_server_args(checkpoint, lab, port, "--execution.idle_timeout_s=3")
-    srv = Launched([str(BIN / "lerobot-temporalflow-serve"), *args], tmp_path / "server1.log",
-                   f"tls/127.0.0.1:{port}").wait_ready()
+    srv = ServerProcess([str(BIN / "lerobot-temporalflow-serve"), *args], tmp_path / "server1.log",
+                        f"tls/127.0.0.1:{port}").wait_ready()
     frames = [scene_frame(s) for s in scene_steps(40)]
     engine = engine_for(srv.endpoint, robot_tls(lab), **FAULT_TIMEOUTS)
     killed = {}
@@ -532,8 +473,8 @@ def test_server_killed_then_restarted_slow(checkpoint, lab, reference_runner, tm
     assert [t for t, _, _ in records if t > killed["at"]] == []  # nothing was answered after the kill
     assert_chunks_are_the_local_ones(records, frames, reference_runner)
 
-    srv = Launched([sys.executable, "-c", SLOW_SERVER, str(SLOW_S), *args], tmp_path / "server2.log",
-                   f"tls/127.0.0.1:{port}").wait_ready()
+    srv = ServerProcess([sys.executable, "-c", SLOW_SERVER, str(SLOW_S), *args], tmp_path / "server2.log",
+                        f"tls/127.0.0.1:{port}").wait_ready()
     try:
         episode2 = [scene_frame(s) for s in scene_steps(60)[20:60]]  # another episode: other frames from tick 0
         engine = engine_for(srv.endpoint, robot_tls(lab), refill_seconds=2.0, action_starvation_grace_s=10.0)
@@ -620,9 +561,9 @@ def test_faults_at_lerobots_defaults_follow_the_turnaround_rule(checkpoint, lab,
     delay = tmp_path / "delay_s"
     delay.write_text("0.6")
     port = free_port()
-    srv = Launched([sys.executable, "-c", DELAYED_SERVER, str(delay),
-                    *tls_server_args(checkpoint, lab, port, "--execution.idle_timeout_s=3")],
-                   tmp_path / "server.log", f"tls/127.0.0.1:{port}").wait_ready()
+    srv = ServerProcess([sys.executable, "-c", DELAYED_SERVER, str(delay),
+                         *tls_server_args(checkpoint, lab, port, "--execution.idle_timeout_s=3")],
+                        tmp_path / "server.log", f"tls/127.0.0.1:{port}").wait_ready()
     frames = [scene_frame(s) for s in scene_steps(60)]
     try:
         engine = engine_for(srv.endpoint, robot_tls(lab), **defaults)

@@ -207,7 +207,7 @@ def sidecar_checkpoint(tmp_path_factory):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_temporalflow.data.labelling import label_dataset
-    from tests.data.data_fixtures import LIBERO_YAML, make_libero_like_dataset
+    from lerobot_temporalflow.data.synthetic import LIBERO_YAML, make_libero_like_dataset
 
     base = tmp_path_factory.mktemp("diag_side")
     root = make_libero_like_dataset(base / "libero_tiny", lengths=(20, 18))
@@ -290,17 +290,16 @@ def test_copied_labels_of_another_camera_are_refused_as_in_training(checkpoints,
     assert f"the flow labels were made for camera {WRIST!r}" in lines[0] and f"history camera is {HEAD!r}" in lines[0]
 
 
-def test_a_dataset_of_another_state_size_names_both(checkpoints, tmp_path, capsys, monkeypatch):
-    import tests.policy.tiny as tiny
+def test_a_dataset_of_another_state_size_names_both(checkpoints, tmp_path, capsys):
+    from tests.policy.tiny import STATE_DIM, make_dataset
 
-    monkeypatch.setattr(tiny, "STATE_DIM", tiny.STATE_DIM + 2)
     root = tmp_path / "wider"
-    tiny.make_dataset(root, episodes=2, length=18)
+    make_dataset(root, episodes=2, length=18, state_dim=STATE_DIM + 2)
     code, lines = _diagnose_lines(capsys, checkpoints["queries"], root)
     assert code == 2 and len(lines) == 1, lines
     assert lines[0] == (f"lerobot-temporalflow-diagnose: --dataset-root {root}: 'observation.state' has shape "
-                        f"({tiny.STATE_DIM},) (meta/info.json) but checkpoint {checkpoints['queries']} was trained with "
-                        f"({tiny.STATE_DIM - 2},) (config.json): diagnose needs a dataset of the checkpoint's robot")
+                        f"({STATE_DIM + 2},) (meta/info.json) but checkpoint {checkpoints['queries']} was trained with "
+                        f"({STATE_DIM},) (config.json): diagnose needs a dataset of the checkpoint's robot")
 
 
 def test_a_dataset_without_fps_is_one_line(checkpoints, tiny_dataset, tmp_path, capsys):

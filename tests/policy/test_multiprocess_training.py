@@ -37,7 +37,7 @@ def _tree_digest(d: Path) -> dict:
 @pytest.fixture(scope="module")
 def sidecar_root(tmp_path_factory):
     from lerobot_temporalflow.data.labelling import label_dataset
-    from tests.data.data_fixtures import LIBERO_YAML, make_libero_like_dataset
+    from lerobot_temporalflow.data.synthetic import LIBERO_YAML, make_libero_like_dataset
 
     root = make_libero_like_dataset(tmp_path_factory.mktemp("ddp") / "libero_tiny", lengths=(20, 18))
     label_dataset(root, LIBERO_YAML, num_workers=1, progress=False)

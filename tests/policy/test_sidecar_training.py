@@ -22,7 +22,7 @@ VENV_BIN = Path(sys.executable).parent
 @pytest.fixture(scope="module")
 def labelled_root(tmp_path_factory):
     from lerobot_temporalflow.data.labelling import label_dataset
-    from tests.data.data_fixtures import LIBERO_YAML, make_libero_like_dataset
+    from lerobot_temporalflow.data.synthetic import LIBERO_YAML, make_libero_like_dataset
 
     root = make_libero_like_dataset(tmp_path_factory.mktemp("side") / "libero_tiny", lengths=(20, 18))
     label_dataset(root, LIBERO_YAML, num_workers=1, progress=False)
@@ -137,7 +137,7 @@ def test_history_frames_get_exactly_pi05s_image_preprocessing(tiny_dataset):
 def two_camera_root(tmp_path_factory):
     """Cameras [wrist, image]; labels for `image` (the LIBERO embodiment's camera.key): the first camera is not it."""
     from lerobot_temporalflow.data.labelling import label_dataset
-    from tests.data.data_fixtures import LIBERO_YAML, make_libero_like_dataset
+    from lerobot_temporalflow.data.synthetic import LIBERO_YAML, make_libero_like_dataset
 
     root = make_libero_like_dataset(tmp_path_factory.mktemp("cams") / "libero_tiny", lengths=(20, 18),
                                     cameras_before=(OTHER,))

@@ -1,90 +1,16 @@
-"""Shared builders for policy tests: tiny LeRobotDatasets (LeRobotDataset.create) and tiny temporalflow / pi05
-policies."""
+"""Shared builders for policy tests: the toy robot's dataset (data/synthetic.make_toy_dataset, here `make_dataset`)
+and tiny policy (inference/loopback.tiny_config, make_policy_and_processors), the batches lerobot-train builds, a
+tiny pi05 policy."""
 
 from __future__ import annotations
 
 import contextlib
 
-import numpy as np
 import torch
 
-from lerobot_temporalflow.constants import flow_key, flow_label_features, flow_mask_key
-
-HEAD = "observation.images.head"
-WRIST = "observation.images.wrist"
-STATE_DIM = ACTION_DIM = 6
-
-
-def synthetic_flow(ep: int, frame: int, rho: int) -> tuple[np.ndarray, np.ndarray]:
-    """A deterministic, learnable label: a smooth field that depends on time, masked on a moving blob."""
-    yy, xx = np.meshgrid(np.arange(16), np.arange(16), indexing="ij")
-    flow = np.stack([np.sin(0.3 * xx + 0.2 * frame) * 0.02, np.cos(0.25 * yy + 0.1 * frame) * 0.02], -1) * rho / 8
-    mask = ((xx - (frame % 16)) ** 2 + (yy - 8) ** 2) < 20
-    if frame - rho < 0:  # the labeller's rule: source before the episode start -> all invalid
-        mask[:] = False
-    return flow.astype(np.float32), mask.astype(np.float32)
-
-
-def make_dataset(root, episodes=2, length=24, with_labels=True, image_hw=(60, 80), fps=10, seed=0, wrist=True):
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    features = {
-        HEAD: {"dtype": "image", "shape": (*image_hw, 3), "names": ["height", "width", "channels"]},
-        "observation.state": {"dtype": "float32", "shape": (STATE_DIM,), "names": [f"j{i}" for i in range(STATE_DIM)]},
-        "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": [f"j{i}" for i in range(ACTION_DIM)]},
-    }
-    if wrist:
-        features[WRIST] = {"dtype": "image", "shape": (32, 32, 3), "names": ["height", "width", "channels"]}
-    if with_labels:
-        features.update({k: {**v, "shape": tuple(v["shape"])} for k, v in flow_label_features().items()})
-    ds = LeRobotDataset.create(repo_id="local/tiny", fps=fps, features=features, root=root, use_videos=False)
-    rng = np.random.default_rng(seed)
-    for ep in range(episodes):
-        for t in range(length):
-            h, w = image_hw
-            img = np.zeros((h, w, 3), dtype=np.uint8)
-            x = int((t / length) * (w - 10))
-            img[h // 3 : h // 3 + 10, x : x + 10] = 255  # a moving square: history matters
-            img[..., 2] = 40 * ep
-            frame = {
-                HEAD: img,
-                "observation.state": np.full(STATE_DIM, t / length, dtype=np.float32) + ep * 0.1,
-                "action": np.sin(np.arange(ACTION_DIM) + t / 3.0).astype(np.float32),
-                "task": "push the square",
-            }
-            if wrist:
-                frame[WRIST] = rng.integers(0, 255, (32, 32, 3), dtype=np.uint8)
-            if with_labels:
-                for rho in (8, 15):
-                    f, m = synthetic_flow(ep, t, rho)
-                    frame[flow_key(rho)], frame[flow_mask_key(rho)] = f, m
-            ds.add_frame(frame)
-        ds.save_episode()
-    ds.finalize()
-    if with_labels:  # what materialize_flow_labels records next to copied labels: the camera they were made for
-        from lerobot_temporalflow.data.attach import write_label_provenance
-
-        write_label_provenance(root, HEAD, "synthetic", (8, 15))
-    return ds
-
-
-def tiny_config(**overrides):
-    from lerobot_temporalflow import TemporalFlowConfig
-
-    kw = dict(model_size="tiny", device="cpu", push_to_hub=False, chunk_size=16, n_action_steps=16,
-              history_camera=HEAD, num_inference_steps=3, tokenizer_max_length=64)
-    kw.update(overrides)
-    return TemporalFlowConfig(**kw)
-
-
-def make_policy_and_processors(ds_meta, seed=0, **overrides):
-    from lerobot.policies.factory import make_policy, make_pre_post_processors
-
-    cfg = tiny_config(**overrides)
-    torch.manual_seed(seed)
-    policy = make_policy(cfg, ds_meta=ds_meta)
-    pre, post = make_pre_post_processors(cfg, dataset_stats=ds_meta.stats)
-    return policy, pre, post
+from lerobot_temporalflow.data.synthetic import HEAD, STATE_DIM, WRIST  # noqa: F401
+from lerobot_temporalflow.data.synthetic import make_toy_dataset as make_dataset  # noqa: F401
+from lerobot_temporalflow.inference.loopback import make_policy_and_processors, tiny_config  # noqa: F401
 
 
 def training_dataset(dataset, cfg, rename_map=None):

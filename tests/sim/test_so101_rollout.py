@@ -12,7 +12,7 @@ import shutil
 
 import pytest
 
-from tests.inference.test_remote import BIN, ENV, Server, free_port
+from lerobot_temporalflow.inference.loopback import BIN, ENV, ServerProcess, free_port
 
 ENV_TYPE = "so101_pickplace"
 TASK = "pick up the purple cube and place it on the green disc"
@@ -76,11 +76,10 @@ def test_quickstart_checkpoint_rolls_out_on_the_so101_sim_locally_and_remotely(q
     flags = subprocess.run([sys.executable, "-m", "lerobot_temporalflow.inference.sim_contract", ENV_TYPE],
                            capture_output=True, text=True, env=ENV, timeout=120, check=True).stdout.split()
     port = free_port()
-    srv = Server("lerobot-temporalflow-serve", [f"--deployment={DEPLOYMENT}",
-                                                f"--model.repo_or_path={quickstart_checkpoint}",
-                                                "--model.device=cpu", *flags,
-                                                f"--zenoh.listen_endpoints=[tcp/127.0.0.1:{port}]"],
-                 tmp_path / "server.log", port)
+    srv = ServerProcess.console_script("lerobot-temporalflow-serve",
+                                       [f"--deployment={DEPLOYMENT}", f"--model.repo_or_path={quickstart_checkpoint}",
+                                        "--model.device=cpu", *flags, f"--zenoh.listen_endpoints=[tcp/127.0.0.1:{port}]"],
+                                       tmp_path / "server.log", port)
     try:
         srv.wait_ready()
         # the README's command: LeRobot's defaults (16 actions at 10 Hz, 1.6 s: a turnaround under ~0.8 s keeps going)
