@@ -10,7 +10,7 @@ from lerobot.configs.types import FeatureType
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
 from .constants import is_flow_label_key
-from .temporal.attention_layout import HISTORY_MODES
+from .temporal.history_modes import HISTORY_MODES, HistoryMode, history_mode as _history_mode
 
 MODEL_SIZES = ("full", "small", "tiny")
 HISTORY_CACHES = ("async", "naive")
@@ -30,11 +30,13 @@ class TemporalFlowConfigError(ValueError):
 @dataclass
 class TemporalFlowConfig(PI05Config):
     # Temporal pathway ------------------------------------------------------------------------------------------
-    # History offsets (long, short) in frames: V15 = frame t-15, V8 = frame t-8 (paper §III-A, 16-step chunks).
-    history_offsets: tuple[int, int] = (15, 8)
+    # History offsets in frames, longest first: V15 = frame t-15, V8 = frame t-8 (paper §III-A, 16-step chunks). Any
+    # number >= 1 of distinct positive offsets, e.g. (12, 6, 3): frame V_rho and query q_rho per offset rho.
+    history_offsets: tuple[int, ...] = (15, 8)
     # Camera key giving history frames and flow labels (the head camera). None: the first camera of the dataset.
     history_camera: str | None = None
-    # Table III rows: queries (Q8+Q15, ours) | q8_only | q15_only | multi_frame (raw history, no queries) | none (pi05)
+    # Table III rows (temporal/history_modes.py): queries (a query per offset: Q8+Q15, ours) | q8_only (the shortest
+    # offset's query) | q15_only (the longest's) | multi_frame (raw history, no queries) | none (pi05)
     # | mem: pi05 with LeRobot's MEM visual memory (arXiv:2603.03596, lerobot/policies/pi05/memory.py) at our size
     # presets, no temporal pathway. mem is set together with pi05's own fields: use_visual_memory=true,
     # memory_frames, memory_stride (in dataset frames: 3 x 8 reads t-16, t-8, t, the window of our t-15/t-8) and
@@ -105,16 +107,11 @@ class TemporalFlowConfig(PI05Config):
         self._check_memory_fields()
         if self.history_cache not in HISTORY_CACHES:
             raise TemporalFlowConfigError(f"history_cache={self.history_cache!r}: expected one of {HISTORY_CACHES}")
-        # int() would truncate (15.7, 8.2) to (15, 8) silently: frames are counted in whole ticks, so only whole
-        # numbers are offsets (15.0 from a YAML/JSON float is 15)
-        raw = tuple(self.history_offsets)
-        whole = all(isinstance(o, numbers.Integral) and not isinstance(o, bool)
-                    or isinstance(o, float) and o.is_integer() for o in raw)
-        offsets = tuple(int(o) for o in raw) if whole else ()
-        if len(offsets) != 2 or offsets[0] <= 0 or offsets[1] <= 0 or offsets[0] <= offsets[1]:
+        offsets, problem = _whole_offsets(self.history_offsets)
+        if problem:
             raise TemporalFlowConfigError(
-                f"history_offsets={self.history_offsets!r}: expected two positive, strictly decreasing whole frame "
-                "offsets (long, short), e.g. (15, 8)"
+                f"history_offsets={self.history_offsets!r}: {problem}; expected one or more distinct positive whole "
+                "frame offsets, strictly decreasing (longest first), e.g. (15, 8) or (12, 6, 3)"
             )
         self.history_offsets = offsets
         if self.flow_loss_weight < 0:
@@ -187,12 +184,12 @@ class TemporalFlowConfig(PI05Config):
 
     def _check_memory_fields(self) -> None:
         """history_mode=mem and pi05's MEM fields go together; nothing combines MEM with our history silently."""
-        if self.history_mode == "mem" and not self.use_visual_memory:
+        if self.uses_memory and not self.use_visual_memory:
             raise TemporalFlowConfigError(
                 "history_mode='mem' is pi05 with LeRobot's MEM visual memory: set use_visual_memory=true "
                 "(--policy.use_visual_memory=true) with memory_frames / memory_stride, e.g. 3 and 8 for t-16, t-8, t"
             )
-        if self.use_visual_memory and self.history_mode != "mem":
+        if self.use_visual_memory and not self.uses_memory:
             raise TemporalFlowConfigError(
                 f"use_visual_memory=true with history_mode={self.history_mode!r}: MEM's visual memory is its own "
                 "baseline row, history_mode='mem'; combining it with the temporal pathway is not supported"
@@ -203,31 +200,31 @@ class TemporalFlowConfig(PI05Config):
                 "language tokens); history_mode='mem' uses MEM's visual memory only"
             )
 
-    # Which pieces of the temporal pathway this mode has --------------------------------------------------------
+    # Which pieces of the temporal pathway this mode has (its record: temporal/history_modes.py) -----------------
+    @property
+    def mode_spec(self) -> HistoryMode:
+        return _history_mode(self.history_mode)
+
     @property
     def uses_history(self) -> bool:
         """The temporal pathway (history frames of the history camera, queries, history cache)."""
-        return self.history_mode not in ("none", "mem")
+        return self.mode_spec.history_frames
 
     @property
     def uses_memory(self) -> bool:
         """LeRobot's MEM visual memory (pi05's code path): every camera at memory_frames x memory_stride."""
-        return self.history_mode == "mem"
+        return self.mode_spec.memory
 
     @property
     def history_frame_offsets(self) -> tuple[int, ...]:
-        """Offsets of the history frames in prefix order (long first, eq. prefix)."""
-        if not self.uses_history:
-            return ()
-        if self.history_mode == "q8_only":  # q8 reads {L, V8, V0, q8}: V15 is never read
-            return (self.history_offsets[1],)
-        return self.history_offsets
+        """Offsets of the history frames in prefix order (long first, eq. prefix); q8_only: t-8 alone (q8 reads
+        {L, V8, V0, q8}, V15 is never read)."""
+        return self.mode_spec.frame_offsets(tuple(self.history_offsets))
 
     @property
     def query_offsets(self) -> tuple[int, ...]:
         """Offsets rho of the supervised queries in prefix order (q8 before q15, eq. prefix)."""
-        short, long = self.history_offsets[1], self.history_offsets[0]
-        return {"queries": (short, long), "q8_only": (short,), "q15_only": (long,)}.get(self.history_mode, ())
+        return self.mode_spec.query_offsets(tuple(self.history_offsets))
 
     @property
     def trains_flow(self) -> bool:
@@ -273,3 +270,19 @@ class TemporalFlowConfig(PI05Config):
             cams = [k for k, ft in self.input_features.items() if ft.type is FeatureType.VISUAL]
             cams = [k for k in cams if ".empty_camera_" not in k]
             self.resolve_history_camera(cams, "the policy's input_features")
+
+
+
+def _whole_offsets(raw) -> tuple[tuple[int, ...], str | None]:
+    """history_offsets as whole frame counts, and what is wrong with them (None: nothing).
+
+    int() would truncate (15.7, 8.2) to (15, 8) silently: frames are counted in whole ticks, so only whole numbers are
+    offsets (15.0 from a YAML/JSON float is 15). Longest first is the prefix order (eq. prefix) and the frames' slots."""
+    raw = tuple(raw) if isinstance(raw, (tuple, list)) else (raw,)
+    whole = all(isinstance(o, numbers.Integral) and not isinstance(o, bool)
+                or isinstance(o, float) and o.is_integer() for o in raw)
+    offsets = tuple(int(o) for o in raw) if whole else ()
+    problem = ("no offset" if not raw else "not whole frame counts" if not whole
+               else "not positive" if min(offsets) <= 0 else "repeated" if len(set(offsets)) < len(offsets)
+               else "not longest first" if list(offsets) != sorted(offsets, reverse=True) else None)
+    return offsets, problem

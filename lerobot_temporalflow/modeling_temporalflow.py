@@ -24,7 +24,7 @@ from .constants import FLOW_GRID, flow_key, flow_mask_key
 from .flow.policy_plane import ImageTransform, transform_image
 from .inference.history_cache import HistoryCache
 from .inference.history_wire import as_time_axis, history_feature_names
-from .temporal import group_names, masked_flow_loss
+from .temporal import masked_flow_loss
 from .temporal_model import History, HistoryKV, TemporalFlowPytorch
 
 logger = logging.getLogger(__name__)
@@ -446,7 +446,7 @@ class TemporalFlowPolicy(PI05Policy):
                               torch.zeros(tokens.shape[0], n_hist, dtype=torch.bool, device=tokens.device))
         _, prefix_pad, prefix_groups = self.model.embed_temporal_prefix(images, img_masks, tokens, masks, history)
         groups, _, allowed = self.model.sequence_layout(prefix_pad, prefix_groups, self.config.chunk_size)
-        return group_names(groups), allowed
+        return self.model.sequence.names(groups), allowed
 
     # Inference -----------------------------------------------------------------------------------------------
     def reset(self):

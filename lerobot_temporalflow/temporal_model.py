@@ -223,7 +223,7 @@ class TemporalFlowPytorch(PI05Pytorch):
     def sequence_layout(self, prefix_pad_masks: Tensor, prefix_layout: TokenLayout, suffix_len: int):
         """Layout, pad masks (B, T) and the (B, T, T) may-attend matrix of prefix + action suffix."""
         layout, pad = self.sequence_groups(prefix_pad_masks, prefix_layout, suffix_len)
-        return layout, pad, build_attention_mask(layout, pad, self.config.history_mode)
+        return layout, pad, build_attention_mask(layout, pad, self.sequence.rule)
 
     def attention_mask_4d(self, plan: LayoutPlan | None, row_groups: TokenLayout, row_pads: Tensor,
                           col_groups: TokenLayout, col_pads: Tensor) -> Tensor:
@@ -238,7 +238,7 @@ class TemporalFlowPytorch(PI05Pytorch):
         if plan is not None and not self.paligemma_with_expert.knowledge_insulation:
             return key_padding_mask(col_pads)
         return prepare_attention_masks_4d(
-            build_cross_mask(row_groups, row_pads, col_groups, col_pads, self.config.history_mode)
+            build_cross_mask(row_groups, row_pads, col_groups, col_pads, self.sequence.rule)
         )
 
     # Training ------------------------------------------------------------------------------------------------

@@ -2,8 +2,8 @@
 flow decoders. LeRobot is imported only where attention_kernels.install() routes pi05's attention kernel."""
 
 from .attention_layout import (
-    GROUP_NAMES,
     HISTORY_MODES,
+    LayoutRule,
     TokenGroup,
     build_attention_mask,
     build_cross_mask,
@@ -13,8 +13,8 @@ from .flow_decoder import FlowDecoder, masked_flow_loss
 from .temporal_tokens import TemporalTokens
 
 __all__ = [
-    "GROUP_NAMES",
     "HISTORY_MODES",
+    "LayoutRule",
     "TokenGroup",
     "build_attention_mask",
     "build_cross_mask",

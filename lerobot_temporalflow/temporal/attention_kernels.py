@@ -1,6 +1,6 @@
 """The joint attention's kernels (``TemporalFlowConfig.attention_kernel``) and the one place a plan meets the attention.
 
-Every kernel has the shape of temporal/kernel_protocol.py: ``plan(rows, cols, mode, device)`` on the host, once per
+Every kernel has the shape of temporal/kernel_protocol.py: ``plan(rows, cols, rule, device)`` on the host, once per
 layout pair, then ``LayoutPlan.attend`` per call.
 
     block_sparse  each row group over the columns its rule allows (temporal/block_attention.py); the default
@@ -22,7 +22,7 @@ from __future__ import annotations
 
 from torch import Tensor
 
-from .attention_layout import TokenLayout
+from .attention_layout import LayoutRule, TokenLayout
 from .block_attention import BlockSparseKernel
 from .flex_kernel import FlexKernel
 from .kernel_protocol import AttentionKernel, LayoutPlan, check_eager_mask, check_plan
@@ -33,7 +33,7 @@ class DenseKernel(AttentionKernel):
 
     name = "dense"
 
-    def plan(self, rows: TokenLayout, cols: TokenLayout, mode: str, device) -> None:
+    def plan(self, rows: TokenLayout, cols: TokenLayout, rule: LayoutRule | str, device) -> None:
         return None
 
 

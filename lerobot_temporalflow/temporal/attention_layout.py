@@ -1,18 +1,24 @@
 """The directed attention layout of TemporalFlow-VLA (paper eq. querymask, Fig. mask).
 
-One builder produces the boolean may-attend matrix for the whole sequence
-``[P_std (V0 of all cameras, L incl. pi05's state tokens); V15; V8; q8; q15; actions]``. The training forward,
-the prefix/KV-cache pass and every denoising step slice this same matrix, so the three can never disagree.
+One rule gives the boolean may-attend matrix for the whole sequence
+``[P_std (V0 of all cameras, L incl. pi05's state tokens); V_rho1; ...; V_rhoH; q_rhoH; ...; q_rho1; actions]``
+(history frames longest offset first, queries shortest first: ``[V15; V8; q8; q15]`` for the paper's (15, 8)). The
+training forward, the prefix/KV-cache pass and every denoising step slice this same matrix, so the three can never
+disagree.
 
-Rules (row = query token, column = key token):
+Token groups are generated from the history frames: ``IMAGE``, ``LANGUAGE``, ``ACTION`` and, for the history frame in
+slot s, ``PATCH(s)`` and ``QUERY(s)``. Their names follow the frame's offset rho (``V12`` / ``q12`` for t-12).
+
+The rule (row = query token, column = key token), written once in ``LayoutRule.may_read``:
 - P_std (images ``V0`` and language ``L``) reads P_std only, exactly pi05's bidirectional prefix, so its hidden
   states are bit-identical whatever the history holds.
 - ``V_rho`` (a history frame) reads its own frame only. Its final states then locate the robot at ``t-rho`` and carry
   no information about ``t``: the motion the flow decoder needs must come through ``z_rho`` (the query), which is
   what makes the flow loss supervise the query rather than the patch states (our choice; the paper leaves it open).
-- ``q8`` reads ``{L, V8, V0, q8}``; ``q15`` reads ``{L, V15, V8, V0, q8, q15}``: the one-way Q8 -> Q15 path.
-- Actions read P_std, q8, q15 and the action block, never ``V8``/``V15`` (eq. jointattn). In ``multi_frame`` mode
-  (Table III "Multi-frame", no queries) actions read the raw history patches instead.
+- ``q_rho`` reads P_std and the patches and queries of every offset <= rho: ``q8`` reads ``{L, V8, V0, q8}``,
+  ``q15`` reads ``{L, V15, V8, V0, q8, q15}`` (the one-way Q8 -> Q15 path).
+- Actions read P_std, the queries and the action block, never the history patches (eq. jointattn). In modes whose
+  actions read the patches (``multi_frame``, Table III "Multi-frame", no queries) they read the raw history instead.
 - Padding: a column that is padding is never read; a padding row reads nothing (pi05's ``pad_2d`` rule,
   lerobot/policies/common/vla_utils.py ``make_att_2d_masks``).
 """
@@ -26,70 +32,108 @@ from enum import IntEnum
 import torch
 from torch import Tensor
 
+from .history_modes import HISTORY_MODES, history_mode
+
+__all__ = ["HISTORY_MODES", "LayoutRule", "TokenGroup", "TokenLayout", "as_rule", "build_attention_mask",
+           "build_cross_mask", "group_names", "is_std_group", "paper_rule", "rule_matrix"]
+
 
 class TokenGroup(IntEnum):
+    """The fixed groups; a history frame's are generated from its slot: ``PATCH(slot)``, ``QUERY(slot)``."""
+
     IMAGE = 0  # V0 of every camera (current frame)
     LANGUAGE = 1  # L: task prompt incl. pi05's discretized state
-    HISTORY_15 = 2  # V15
-    HISTORY_8 = 3  # V8
-    QUERY_8 = 4  # q8
-    QUERY_15 = 5  # q15
-    ACTION = 6  # the action-expert suffix
+    ACTION = 2  # the action-expert suffix
+
+    @staticmethod
+    def PATCH(slot: int) -> int:  # noqa: N802 (a generated member)
+        """The patches of the history frame in ``slot`` (prefix order, longest offset first)."""
+        return 3 + 2 * int(slot)
+
+    @staticmethod
+    def QUERY(slot: int) -> int:  # noqa: N802
+        """The query supervised over the interval of the history frame in ``slot``."""
+        return 4 + 2 * int(slot)
 
 
-GROUP_NAMES = {
-    TokenGroup.IMAGE: "V0",
-    TokenGroup.LANGUAGE: "L",
-    TokenGroup.HISTORY_15: "V15",
-    TokenGroup.HISTORY_8: "V8",
-    TokenGroup.QUERY_8: "q8",
-    TokenGroup.QUERY_15: "q15",
-    TokenGroup.ACTION: "action",
-}
+_P_STD = frozenset({int(TokenGroup.IMAGE), int(TokenGroup.LANGUAGE)})
+_FIXED_NAMES = {int(TokenGroup.IMAGE): "V0", int(TokenGroup.LANGUAGE): "L", int(TokenGroup.ACTION): "action"}
 
-_G = TokenGroup
-_P_STD = {_G.IMAGE, _G.LANGUAGE}
-# may_read[row] = the set of groups that row group may attend to (eq. querymask).
-_RULES: dict[str, dict[TokenGroup, set[TokenGroup]]] = {
-    "queries": {
-        _G.IMAGE: _P_STD,
-        _G.LANGUAGE: _P_STD,
-        _G.HISTORY_15: {_G.HISTORY_15},
-        _G.HISTORY_8: {_G.HISTORY_8},
-        _G.QUERY_8: {_G.LANGUAGE, _G.HISTORY_8, _G.IMAGE, _G.QUERY_8},
-        _G.QUERY_15: {_G.LANGUAGE, _G.HISTORY_15, _G.HISTORY_8, _G.IMAGE, _G.QUERY_8, _G.QUERY_15},
-        _G.ACTION: _P_STD | {_G.QUERY_8, _G.QUERY_15, _G.ACTION},
-    },
-    "multi_frame": {
-        _G.IMAGE: _P_STD,
-        _G.LANGUAGE: _P_STD,
-        _G.HISTORY_15: {_G.HISTORY_15},
-        _G.HISTORY_8: {_G.HISTORY_8},
-        _G.ACTION: _P_STD | {_G.HISTORY_15, _G.HISTORY_8, _G.ACTION},
-    },
-}
-_RULES["none"] = {_G.IMAGE: _P_STD, _G.LANGUAGE: _P_STD, _G.ACTION: _P_STD | {_G.ACTION}}
-# pi05 + LeRobot's MEM visual memory (lerobot/policies/pi05/memory.py): the past frames are fused into each camera's
-# V0 tokens inside SigLIP and dropped before the language model, so the prefix and its mask are pi05's.
-_RULES["mem"] = _RULES["none"]
-# Single-query ablations (Table III) keep the same rules; the absent query simply has no tokens.
-_RULES["q8_only"] = _RULES["queries"]
-_RULES["q15_only"] = _RULES["queries"]
 
-HISTORY_MODES = ("queries", "q8_only", "q15_only", "multi_frame", "none", "mem")
+@dataclass(frozen=True)
+class LayoutRule:
+    """The may-attend rule of one configuration: its history frames (offset by slot), which of them have a query, and
+    whether the actions read the patches. Hashable: kernels plan from it, once per layout pair."""
+
+    mode: str  # the history mode's name (messages)
+    rhos: tuple[int, ...] = ()  # offset of the history frame in each slot (prefix order)
+    query_rhos: tuple[int, ...] = ()  # the offsets with a query (a subset of rhos)
+    actions_read_patches: bool = False
+
+    @classmethod
+    def of(cls, mode: str, frames=None) -> LayoutRule:
+        """From a mode name and its HistoryFrames (None: no history frames)."""
+        spec = history_mode(mode)
+        if frames is None:
+            return cls(spec.name, actions_read_patches=spec.actions_read_patches)
+        return cls(spec.name, tuple(f.rho for f in frames), tuple(f.rho for f in frames if f.query_group is not None),
+                   spec.actions_read_patches)
+
+    @property
+    def n_groups(self) -> int:
+        return 3 + 2 * len(self.rhos)
+
+    def may_read(self) -> dict[int, frozenset[int]]:
+        """row group -> the groups it may attend to (eq. querymask, eq. jointattn; module docstring)."""
+        patch = {rho: TokenGroup.PATCH(s) for s, rho in enumerate(self.rhos)}
+        query = {rho: TokenGroup.QUERY(s) for s, rho in enumerate(self.rhos) if rho in self.query_rhos}
+        rule = {g: _P_STD for g in _P_STD}  # P_std reads P_std
+        rule.update({g: frozenset({g}) for g in patch.values()})  # a patch reads its own frame
+        for rho, q in query.items():  # q_rho: P_std, the patches and queries of offsets <= rho
+            rule[q] = _P_STD | {patch[r] for r in patch if r <= rho} | {query[r] for r in query if r <= rho}
+        actions = _P_STD | set(query.values()) | {int(TokenGroup.ACTION)}
+        if self.actions_read_patches:
+            actions |= set(patch.values())
+        rule[int(TokenGroup.ACTION)] = frozenset(actions)
+        return rule
+
+    @functools.cached_property
+    def matrix(self) -> Tensor:
+        """(G, G) bool: rule[row_group, col_group] (host; callers never write to it)."""
+        rule = torch.zeros(self.n_groups, self.n_groups, dtype=torch.bool)
+        for row, cols in self.may_read().items():
+            rule[row, sorted(cols)] = True
+        return rule
+
+    def name(self, group: int) -> str:
+        group = int(group)
+        if group in _FIXED_NAMES:
+            return _FIXED_NAMES[group]
+        slot, is_query = divmod(group - 3, 2)
+        if group < 3 or slot >= len(self.rhos):
+            raise ValueError(f"token group {group} is not a group of this layout (history frames t-{self.rhos})")
+        return f"{'q' if is_query else 'V'}{self.rhos[slot]}"
+
+
+PAPER_OFFSETS = (15, 8)  # the paper's (long, short), TemporalFlowConfig.history_offsets' default
+
+
+def paper_rule(mode: str) -> LayoutRule:
+    """The rule of ``mode`` over both of the paper's frames (V15 in slot 0, V8 in slot 1) with the mode's queries:
+    what a bare mode name stands for where no configuration gives the frames (tests, benchmarks)."""
+    spec = history_mode(mode)
+    rhos = PAPER_OFFSETS if spec.history_frames else ()
+    return LayoutRule(spec.name, rhos, spec.query_offsets(rhos), spec.actions_read_patches)
+
+
+def as_rule(rule: LayoutRule | str) -> LayoutRule:
+    return paper_rule(rule) if isinstance(rule, str) else rule
 
 
 @functools.lru_cache(maxsize=None)  # read by every mask build and denoising step; callers never write to it
-def rule_matrix(mode: str) -> torch.Tensor:
-    """(G, G) bool: rule[row_group, col_group]."""
-    if mode not in _RULES:
-        raise ValueError(f"history_mode={mode!r} is not one of {HISTORY_MODES}")
-    n = len(TokenGroup)
-    rule = torch.zeros(n, n, dtype=torch.bool)
-    for row, cols in _RULES[mode].items():
-        for col in cols:
-            rule[row, col] = True
-    return rule
+def rule_matrix(rule: LayoutRule | str) -> torch.Tensor:
+    """(G, G) bool: rule[row_group, col_group]; a mode name means its paper_rule."""
+    return as_rule(rule).matrix
 
 
 @dataclass(frozen=True)
@@ -133,8 +177,10 @@ class TokenLayout:
         """Indices of ``group``'s positions, in order."""
         return tuple(i for i, g in enumerate(self.groups) if g == int(group))
 
-    def names(self) -> list[str]:
-        return [GROUP_NAMES[TokenGroup(g)] for g in self.groups]
+    def names(self, rule: LayoutRule | str) -> list[str]:
+        """Every position's group name (``V0``, ``L``, ``V15``, ``q8``, ``action``) under ``rule``'s frames."""
+        rule = as_rule(rule)
+        return [rule.name(g) for g in self.groups]
 
 
 _STD_IDS = frozenset(int(g) for g in _P_STD)
@@ -149,18 +195,19 @@ def _group_ids(groups: TokenLayout | Tensor, device) -> Tensor:
     return groups.ids(device) if isinstance(groups, TokenLayout) else groups
 
 
-def build_attention_mask(groups: TokenLayout | Tensor, pad_masks: Tensor, mode: str) -> Tensor:
+def build_attention_mask(groups: TokenLayout | Tensor, pad_masks: Tensor, rule: LayoutRule | str) -> Tensor:
     """The may-attend matrix of one sequence over itself.
 
     groups: the layout, or (T,) / (B, T) long TokenGroup ids of every position (prefix then suffix).
     pad_masks: (B, T) bool, True = real token.
     Returns (B, T, T) bool, allowed[b, i, j] = token i may attend to token j.
     """
-    return build_cross_mask(groups, pad_masks, groups, pad_masks, mode)
+    return build_cross_mask(groups, pad_masks, groups, pad_masks, rule)
 
 
 def build_cross_mask(
-    row_groups: TokenLayout | Tensor, row_pads: Tensor, col_groups: TokenLayout | Tensor, col_pads: Tensor, mode: str
+    row_groups: TokenLayout | Tensor, row_pads: Tensor, col_groups: TokenLayout | Tensor, col_pads: Tensor,
+    rule: LayoutRule | str,
 ) -> Tensor:
     """The may-attend matrix of query rows over key columns in any order (the same rules, by group).
 
@@ -170,7 +217,7 @@ def build_cross_mask(
     (B, Tk). Returns (B, Tq, Tk) bool.
     """
     row_groups, col_groups = _group_ids(row_groups, row_pads.device), _group_ids(col_groups, col_pads.device)
-    rule = rule_matrix(mode).to(row_groups.device)
+    rule = rule_matrix(rule).to(row_groups.device)
     if row_groups.dim() == 1 and col_groups.dim() == 1:  # one layout for the batch: index (Tq, Tk) once
         allowed = rule[row_groups[:, None], col_groups[None, :]][None]  # (1, Tq, Tk)
     else:
@@ -181,7 +228,8 @@ def build_cross_mask(
     return allowed & col_pads[:, None, :] & row_pads[:, :, None]
 
 
-def group_names(groups: TokenLayout | Tensor) -> list[str]:
+def group_names(groups: TokenLayout | Tensor, rule: LayoutRule | str) -> list[str]:
+    """Group names of a layout or of (T,) group ids under ``rule``'s frames (a mode name: the paper's)."""
     if isinstance(groups, TokenLayout):
-        return groups.names()
-    return [GROUP_NAMES[TokenGroup(int(g))] for g in groups.tolist()]
+        return groups.names(rule)
+    return [as_rule(rule).name(g) for g in groups.tolist()]

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .attention_layout import TokenLayout, rule_matrix
+from .attention_layout import LayoutRule, TokenLayout, rule_matrix
 from .kernel_protocol import AttentionKernel, LayoutPlan, key_padding_mask
 
 __all__ = ["AttentionBlock", "BlockPlan", "BlockSparseKernel", "blockwise_attention", "key_padding_mask", "plan_blocks"]
@@ -64,10 +64,11 @@ def _num_cols(cols: slice | Tensor, k_len: int) -> int:
     return len(range(*cols.indices(k_len))) if isinstance(cols, slice) else int(cols.numel())
 
 
-def plan_blocks(row_layout: TokenLayout, col_layout: TokenLayout, mode: str, device="cpu") -> BlockPlan:
+def plan_blocks(row_layout: TokenLayout, col_layout: TokenLayout, rule: LayoutRule | str, device="cpu") -> BlockPlan:
     """Plan for query positions laid out as ``row_layout`` over keys laid out as ``col_layout``.
 
-    The rows of a group read the columns whose group its rule allows (attention_layout._RULES); consecutive rows
+    The rows of a group read the columns whose group its rule allows (attention_layout.LayoutRule; a mode name:
+    its rule over the paper's two frames); consecutive rows
     with the same readable set form one block. Padding stays in the additive mask, which is sliced per block.
     Planned on the host from the layouts (no device read-back); ``device`` only holds a non-contiguous column index.
     The model plans each of its passes once (temporal/sequence_plan.SequencePlan.kernel_plan).
@@ -75,11 +76,12 @@ def plan_blocks(row_layout: TokenLayout, col_layout: TokenLayout, mode: str, dev
     # A column index made under torch.inference_mode (lerobot-eval, select_action) could not be used by a later
     # training forward ("Inference tensors cannot be saved for backward"): build it as an ordinary tensor.
     with torch.inference_mode(False):
-        return _build_plan(row_layout.groups, col_layout.groups, mode, torch.device(device))
+        return _build_plan(row_layout.groups, col_layout.groups, rule, torch.device(device))
 
 
-def _build_plan(row_groups: tuple[int, ...], col_groups: tuple[int, ...], mode: str, device) -> BlockPlan:
-    rule = rule_matrix(mode)
+def _build_plan(row_groups: tuple[int, ...], col_groups: tuple[int, ...], rule: LayoutRule | str,
+                device) -> BlockPlan:
+    rule = rule_matrix(rule)
     readable = rule[torch.tensor(row_groups)][:, torch.tensor(col_groups)]  # (Tq, Tk) bool, by group only
     blocks, start = [], 0
     for i in range(1, len(row_groups) + 1):
@@ -137,5 +139,5 @@ class BlockSparseKernel(AttentionKernel):
 
     name = "block_sparse"
 
-    def plan(self, rows: TokenLayout, cols: TokenLayout, mode: str, device) -> BlockPlan:
-        return plan_blocks(rows, cols, mode, device)
+    def plan(self, rows: TokenLayout, cols: TokenLayout, rule: LayoutRule | str, device) -> BlockPlan:
+        return plan_blocks(rows, cols, rule, device)

@@ -42,7 +42,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .attention_layout import TokenLayout, rule_matrix
+from .attention_layout import LayoutRule, TokenLayout, rule_matrix
 from .kernel_protocol import AttentionKernel, LayoutPlan
 
 # The kernel options torch's flex_attention passes its operator (flex_attention._apply_kernel_options' defaults);
@@ -61,15 +61,15 @@ class FlexPlan(LayoutPlan):
         return flex_attention_forward(module, query, key, value, attention_mask, scaling, self, dropout=dropout)
 
 
-def plan_flex(row_layout: TokenLayout, col_layout: TokenLayout, mode: str, device="cpu") -> FlexPlan:
+def plan_flex(row_layout: TokenLayout, col_layout: TokenLayout, rule: LayoutRule | str, device="cpu") -> FlexPlan:
     """The BlockMask of ``row_layout`` over ``col_layout``, planned on the host from the layouts (the model plans each
     of its passes once: temporal/sequence_plan.SequencePlan.kernel_plan)."""
     # made as ordinary tensors even under torch.inference_mode, so that a later training backward can save them
     with torch.inference_mode(False):
-        return _build_plan(row_layout.groups, col_layout.groups, mode, torch.device(device), rule_matrix(mode))
+        return _build_plan(row_layout.groups, col_layout.groups, torch.device(device), rule_matrix(rule))
 
 
-def _build_plan(row_groups, col_groups, mode, device, rule: Tensor) -> FlexPlan:
+def _build_plan(row_groups, col_groups, device, rule: Tensor) -> FlexPlan:
     from torch.nn.attention.flex_attention import create_block_mask
 
     rule = rule.clone()
@@ -146,5 +146,5 @@ class FlexKernel(AttentionKernel):
 
     name = "flex"
 
-    def plan(self, rows: TokenLayout, cols: TokenLayout, mode: str, device) -> FlexPlan:
-        return plan_flex(rows, cols, mode, device)
+    def plan(self, rows: TokenLayout, cols: TokenLayout, rule: LayoutRule | str, device) -> FlexPlan:
+        return plan_flex(rows, cols, rule, device)

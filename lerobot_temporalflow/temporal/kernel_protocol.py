@@ -7,9 +7,9 @@ Each kernel computes pi05's masked attention, transformers' ``modeling_gemma.eag
 with ``mask`` the directed layout of eq. querymask (attention_layout.py: by the group of row i and of column j) plus
 the key padding. It does so in two steps:
 
-``AttentionKernel.plan(rows, cols, mode, device)``
-    On the host, from the two TokenLayouts alone (the group id of every query row and key column, and the mode's
-    rules ``attention_layout.rule_matrix``): whatever the kernel precomputes for that layout pair (the model
+``AttentionKernel.plan(rows, cols, rule, device)``
+    On the host, from the two TokenLayouts alone (the group id of every query row and key column, and the
+    configuration's ``attention_layout.LayoutRule``): whatever the kernel precomputes for that layout pair (the model
     asks once per pass and device: temporal/sequence_plan.SequencePlan.kernel_plan). Returns a ``LayoutPlan``, or
     None for a kernel that needs none (dense: the rules then travel in the full (B, 1, Tq, Tk) mask and
     transformers' eager kernel evaluates them).
@@ -36,7 +36,7 @@ import abc
 
 from torch import Tensor
 
-from .attention_layout import TokenLayout
+from .attention_layout import LayoutRule, TokenLayout
 
 
 class LayoutPlan(abc.ABC):
@@ -57,7 +57,7 @@ class AttentionKernel(abc.ABC):
     name: str
 
     @abc.abstractmethod
-    def plan(self, rows: TokenLayout, cols: TokenLayout, mode: str, device) -> LayoutPlan | None:
+    def plan(self, rows: TokenLayout, cols: TokenLayout, rule: LayoutRule | str, device) -> LayoutPlan | None:
         """Host-side, from the layouts alone; None: the full layout mask, eager."""
 
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from .attention_layout import TokenGroup, TokenLayout, is_std_group, rule_matrix
+from .attention_layout import LayoutRule, TokenGroup, TokenLayout, is_std_group
 from .history_frames import HistoryFrames
 
 
@@ -50,6 +50,8 @@ class SequencePlan(nn.Module):
                  tokenizer_max_length: int, chunk_size: int, mode: str, kernel):
         super().__init__()
         self.mode, self.kernel, self.tokens_per_frame = mode, kernel, tokens_per_frame
+        # the may-attend rule of these frames (attention_layout.LayoutRule): every mask and kernel plan reads it
+        self.rule = LayoutRule.of(mode, frames)
         self.std = TokenLayout.of([TokenGroup.IMAGE] * (n_cameras * tokens_per_frame)
                                   + [TokenGroup.LANGUAGE] * tokenizer_max_length)
         self.temporal = TokenLayout(frames.block_groups(tokens_per_frame) if frames is not None else ())
@@ -68,7 +70,8 @@ class SequencePlan(nn.Module):
             passes.append(Pass(f"frame {frame.rho}", patches, patches))
         # A denoising step's cache is a prefix's action-readable columns (TemporalFlowPytorch.action_readable_cache)
         # or, where nothing is cut, the prefix itself; its keys are those columns and then the actions.
-        self.readable = {"prefix": _readable(self.prefix, mode), "cached": _readable(self.cached_cols, mode)}
+        self.readable = {"prefix": _readable(self.prefix, self.rule),
+                         "cached": _readable(self.cached_cols, self.rule)}
         self._prefixes: list[tuple[str, TokenLayout]] = []
         for kind, full in (("prefix", self.prefix), ("cached", self.cached_cols)):
             for variant, layout in ((kind, full), (f"{kind} readable", self.readable[kind].layout)):
@@ -86,6 +89,10 @@ class SequencePlan(nn.Module):
         for variant, layout in self._prefixes:
             self.register_buffer(_std_name(variant), torch.tensor([is_std_group(g) for g in layout.groups],
                                                                    dtype=torch.bool), persistent=False)
+
+    def names(self, layout: TokenLayout) -> list[str]:
+        """Every position's group name under this configuration's frames (``V0``, ``L``, ``V15``, ``q8``, ``action``)."""
+        return layout.names(self.rule)
 
     # Which pass ------------------------------------------------------------------------------------------------
     def prefix_variant(self, layout: TokenLayout) -> str:
@@ -120,7 +127,7 @@ class SequencePlan(nn.Module):
             p = self.passes[name]
             # A plan made under torch.inference_mode (lerobot-eval) must still serve a later training backward.
             with torch.inference_mode(False):
-                self._kernel_plans[key] = self.kernel.plan(p.rows, p.cols, self.mode, device)
+                self._kernel_plans[key] = self.kernel.plan(p.rows, p.cols, self.rule, device)
         return self._kernel_plans[key]
 
     def readable_index(self, kind: str) -> Tensor:
@@ -136,8 +143,8 @@ class SequencePlan(nn.Module):
         return self.temporal_position_ids[slots.start:slots.stop][None].expand(bsize, -1)
 
 
-def _readable(layout: TokenLayout, mode: str) -> ReadableColumns:
-    readable = rule_matrix(mode)[int(TokenGroup.ACTION)].tolist()  # (G,) on the host, at construction
+def _readable(layout: TokenLayout, rule: LayoutRule) -> ReadableColumns:
+    readable = rule.matrix[int(TokenGroup.ACTION)].tolist()  # (G,) on the host, at construction
     kept = tuple(i for i, g in enumerate(layout.groups) if readable[g])
     return ReadableColumns(kept, TokenLayout(tuple(layout.groups[i] for i in kept)))
 

@@ -22,6 +22,8 @@ from tests.numerics import assert_equal_up_to_summation_order, magnitude
 from tests.policy.test_block_attention import _Attn, layout
 
 G = TokenGroup
+# the paper's pair (15, 8): V15 in slot 0, V8 in slot 1 (temporal/history_frames.py)
+V15, V8, Q15, Q8 = G.PATCH(0), G.PATCH(1), G.QUERY(0), G.QUERY(1)
 MODES = ["queries", "q8_only", "q15_only", "multi_frame", "none"]
 
 
@@ -82,7 +84,7 @@ def test_flex_equals_block_sparse_for_suffix_rows_over_reordered_columns(mode):
     """The denoising step on a cached replan: action rows over [V15; V8; P_std; queries; actions] columns."""
     groups = layout(mode)
     n_std = groups.std_len
-    hist = [i for i, g in enumerate(groups.groups) if g in (G.HISTORY_15, G.HISTORY_8)]
+    hist = [i for i, g in enumerate(groups.groups) if g in (V15, V8)]
     rest = [i for i in range(len(groups)) if i not in hist]
     cols = TokenLayout.of([groups.groups[i] for i in hist + rest])  # history first, as encode_prefix_cached
     rows = cols[-3:]
@@ -123,8 +125,8 @@ def test_rows_whose_readable_keys_are_all_padding_behave_as_block_sparse():
 def test_a_row_group_that_reads_no_column_present_reads_every_column_as_block_sparse():
     """q8's rule reads {L, V8, V0, q8}; over V15's columns alone it reads nothing. plan_blocks evaluates such a group
     densely; flex lets it read every column too (no valid mode has such a group: both only make it finite)."""
-    rows = TokenLayout.of([G.QUERY_8] * 2 + [G.HISTORY_15] * 3)
-    cols = TokenLayout.of([G.HISTORY_15] * 5)
+    rows = TokenLayout.of([Q8] * 2 + [V15] * 3)
+    cols = TokenLayout.of([V15] * 5)
     q, k, v = qkv(len(rows), len(cols), seed=3)
     keys = key_padding_mask(torch.ones(2, len(cols), dtype=torch.bool))
     assert_same(evaluate(plan_flex(rows, cols, "queries"), q, k, v, keys),

@@ -15,16 +15,18 @@ from tests.numerics import assert_equal_up_to_summation_order, magnitude
 from tests.policy.tiny import make_policy_and_processors, training_batch
 
 G = TokenGroup
+# the paper's pair (15, 8): V15 in slot 0, V8 in slot 1 (temporal/history_frames.py)
+V15, V8, Q15, Q8 = G.PATCH(0), G.PATCH(1), G.QUERY(0), G.QUERY(1)
 
 
 def layout(mode, n_img=6, n_lang=4, n_hist=5, chunk=3):
     groups = [G.IMAGE] * n_img + [G.LANGUAGE] * n_lang
     if mode != "none":
-        groups += [G.HISTORY_15] * n_hist + [G.HISTORY_8] * n_hist
+        groups += [V15] * n_hist + [V8] * n_hist
     if mode in ("queries", "q8_only"):
-        groups += [G.QUERY_8]
+        groups += [Q8]
     if mode in ("queries", "q15_only"):
-        groups += [G.QUERY_15]
+        groups += [Q15]
     return TokenLayout.of(groups + [G.ACTION] * chunk)
 
 
@@ -120,7 +122,7 @@ def test_a_layout_is_planned_on_the_host_never_from_a_device_tensor():
     with pytest.raises(TypeError, match="host group ids"):
         TokenLayout.of(torch.tensor([0, 1]))
     groups = layout("queries")
-    assert groups.std_len == 10 and groups.positions(G.QUERY_8) == (20,) and groups.positions(G.HISTORY_8)[0] == 15
+    assert groups.std_len == 10 and groups.positions(Q8) == (20,) and groups.positions(V8)[0] == 15
     assert torch.equal(groups.ids("cpu"), torch.tensor(groups.groups))
 
 

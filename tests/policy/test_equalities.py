@@ -479,7 +479,7 @@ def test_a_wrong_flex_mask_is_caught(built, monkeypatch):
 
     def wrong_rule(mode):
         rule = rule_matrix(mode).clone()
-        rule[TokenGroup.ACTION, TokenGroup.HISTORY_8] = True
+        rule[TokenGroup.ACTION, TokenGroup.PATCH(1)] = True  # V8: slot 1 of (15, 8)
         return rule
 
     flex.model.sequence._kernel_plans.clear()  # the kept BlockMasks were made with the right rule
@@ -519,10 +519,10 @@ def test_queries_read_the_discretised_state(tiny_dataset, queries_bundle):
             states.append((tokens, prefix_out, groups))
     (tokens0, out0, groups), (tokens1, out1, _) = states
     assert not torch.equal(tokens0, tokens1)  # the state is in the prompt
-    for group in (TokenGroup.QUERY_8, TokenGroup.QUERY_15):
+    for group in (TokenGroup.QUERY(1), TokenGroup.QUERY(0)):  # q8, q15
         z = groups.ids("cpu") == int(group)
         assert (out0[:, z] - out1[:, z]).abs().amax(dim=(1, 2)).min() > 1e-6, group  # every row's query moved
-    for group in (TokenGroup.HISTORY_15, TokenGroup.HISTORY_8):
+    for group in (TokenGroup.PATCH(0), TokenGroup.PATCH(1)):  # V15, V8
         patches = groups.ids("cpu") == int(group)
         assert torch.equal(out0[:, patches], out1[:, patches]), group
 

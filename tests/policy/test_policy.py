@@ -113,12 +113,12 @@ def test_attention_layout_is_the_one_forward_uses(policy_bundle):
     assert groups.count("V0") == 2 * 256 and groups.count("L") == n_lang
     assert groups.count("V15") == groups.count("V8") == 256 and groups.count("q8") == groups.count("q15") == 1
     assert groups.count("action") == policy.config.chunk_size and allowed.shape == (4, len(groups), len(groups))
-    g = torch.tensor([["V0", "L", "V15", "V8", "q8", "q15", "action"].index(x) for x in groups])
-    act, hist = g == TokenGroup.ACTION, (g == TokenGroup.HISTORY_8) | (g == TokenGroup.HISTORY_15)
+    named = lambda *names: torch.tensor([x in names for x in groups])  # noqa: E731
+    act, hist = named("action"), named("V8", "V15")
     assert not allowed[:, act][:, :, hist].any()
-    assert allowed[:, act][:, :, g == TokenGroup.QUERY_15].all()
+    assert allowed[:, act][:, :, named("q15")].all()
     lang_pad = ~batch["observation.language.attention_mask"].bool()  # padded language tokens are never read
-    lang_cols = (g == TokenGroup.LANGUAGE).nonzero().squeeze(-1)
+    lang_cols = named("L").nonzero().squeeze(-1)
     assert not allowed[:, :, lang_cols][lang_pad[:, None, :].expand(-1, len(groups), -1)].any()
 
 
@@ -158,7 +158,7 @@ def test_p_std_hidden_states_are_bit_identical_whatever_the_history(policy_bundl
     real = torch.cat([torch.ones(4, n_img, dtype=torch.bool), batch["observation.language.attention_mask"].bool()], 1)
     # every real P_std token (padding rows read nothing and are never read, so their values are meaningless)
     assert torch.equal(outs[0][0][:, p_std][real], outs[1][0][:, p_std][real])
-    q = outs[0][1] == TokenGroup.QUERY_15
+    q = outs[0][1] == TokenGroup.QUERY(0)  # q15: the query of slot 0 (t-15)
     assert not torch.equal(outs[0][0][:, q], outs[1][0][:, q])  # ...while the queries do see the history
 
 

@@ -10,8 +10,10 @@ from lerobot_temporalflow.temporal.sequence_plan import SequencePlan
 from tests.policy.tiny import make_policy_and_processors, training_batch
 
 G = TokenGroup
+# the paper's pair (15, 8): V15 in slot 0, V8 in slot 1 (temporal/history_frames.py)
+V15, V8, Q15, Q8 = G.PATCH(0), G.PATCH(1), G.QUERY(0), G.QUERY(1)
 N = 4  # tokens per frame
-FRAMES = HistoryFrames((HistoryFrame(15, 0, G.HISTORY_15, G.QUERY_15), HistoryFrame(8, 1, G.HISTORY_8, G.QUERY_8)),
+FRAMES = HistoryFrames((HistoryFrame(15, 0, V15, Q15), HistoryFrame(8, 1, V8, Q8)),
                        (8, 15))
 
 
@@ -24,16 +26,16 @@ def test_the_queries_plan_lays_out_every_pass():
     p = plan()
     std = [G.IMAGE] * 8 + [G.LANGUAGE] * 5
     assert p.std.groups == tuple(std)
-    assert p.prefix.groups == tuple(std + [G.HISTORY_15] * N + [G.HISTORY_8] * N + [G.QUERY_8, G.QUERY_15])
+    assert p.prefix.groups == tuple(std + [V15] * N + [V8] * N + [Q8, Q15])
     assert p.passes["training"].rows == p.passes["training"].cols == p.prefix + p.actions
     assert p.actions.groups == (G.ACTION,) * 3
-    assert p.frame_pass(15).rows.groups == (G.HISTORY_15,) * N and p.frame_pass(8).cols.groups == (G.HISTORY_8,) * N
+    assert p.frame_pass(15).rows.groups == (V15,) * N and p.frame_pass(8).cols.groups == (V8,) * N
     # the replan on cached history: history columns first, rows P_std and the queries
-    assert p.cached_rows.groups == tuple(std + [G.QUERY_8, G.QUERY_15])
-    assert p.cached_cols.groups == tuple([G.HISTORY_15] * N + [G.HISTORY_8] * N + std + [G.QUERY_8, G.QUERY_15])
+    assert p.cached_rows.groups == tuple(std + [Q8, Q15])
+    assert p.cached_cols.groups == tuple([V15] * N + [V8] * N + std + [Q8, Q15])
     # actions never read V8/V15 (eq. jointattn): the full prefix keeps P_std + queries (an index), the cached a slice
     full, cached = p.readable["prefix"], p.readable["cached"]
-    assert full.layout.groups == cached.layout.groups == tuple(std + [G.QUERY_8, G.QUERY_15])
+    assert full.layout.groups == cached.layout.groups == tuple(std + [Q8, Q15])
     assert full.kept == tuple(range(13)) + (21, 22) and not full.contiguous
     assert cached.kept == tuple(range(8, 23)) and cached.contiguous
     assert p.readable_index("prefix").tolist() == list(full.kept)
