@@ -21,12 +21,15 @@ VENV_BIN = Path(sys.executable).parent
         (dict(history_mode="three_queries"), "history_mode='three_queries'"),
         (dict(history_offsets=(8, 15)), "history_offsets"),
         (dict(history_offsets=(15, 0)), "history_offsets"),
-        (dict(history_offsets=(15,)), "history_offsets"),
+        (dict(history_offsets=(12, 6, 6)), r"history_offsets=\(12, 6, 6\): repeated; expected one or more distinct"),
+        (dict(history_offsets=(12, -6, 3)), r"history_offsets=\(12, -6, 3\): not positive"),
+        (dict(history_offsets=()), r"history_offsets=\(\): no offset"),
         (dict(model_size="huge"), "model_size='huge'"),
         (dict(history_cache="sometimes"), "history_cache='sometimes'"),
         (dict(flow_loss_weight=-1.0), "flow_loss_weight"),
-        (dict(history_offsets=(15.7, 8.2)), r"history_offsets=\(15.7, 8.2\): expected two positive, strictly decreasing "
-                                            "whole frame offsets"),
+        (dict(history_offsets=(15.7, 8.2)), r"history_offsets=\(15.7, 8.2\): not whole frame counts; expected one or "
+                                            "more distinct positive whole frame offsets, strictly decreasing"),
+        (dict(history_offsets=(8, 15)), r"history_offsets=\(8, 15\): not longest first"),
     ],
 )
 def test_invalid_config_names_the_field(kw, match):
@@ -37,6 +40,14 @@ def test_invalid_config_names_the_field(kw, match):
 def test_whole_float_offsets_are_frames():
     """A YAML/JSON 15.0 is frame 15; only a fractional offset (silently truncated before) is refused."""
     assert tiny_config(history_offsets=(15.0, 8)).history_offsets == (15, 8)
+
+
+@pytest.mark.parametrize("offsets, frames, queries", [((15,), (15,), (15,)), ((12, 6, 3), (12, 6, 3), (3, 6, 12)),
+                                                      ([20, 10, 5, 1], (20, 10, 5, 1), (1, 5, 10, 20))])
+def test_any_number_of_offsets_has_a_frame_and_a_query_each(offsets, frames, queries):
+    cfg = tiny_config(history_offsets=offsets)
+    assert cfg.history_offsets == frames and cfg.history_frame_offsets == frames and cfg.query_offsets == queries
+    assert cfg.image_observation_delta_indices == [-o for o in frames] + [0]
 
 
 # Every check TemporalFlowConfig.__post_init__ runs (pi05's own included, through super()), as a lerobot CLI flag and
@@ -51,6 +62,7 @@ CONFIG_CHECKS = {
     "history_cache": ("--policy.history_cache=sometimes", dict(history_cache="sometimes")),
     "history_offsets_equal": ("--policy.history_offsets=[8,8]", dict(history_offsets=(8, 8))),
     "history_offsets_zero": ("--policy.history_offsets=[15,0]", dict(history_offsets=(15, 0))),
+    "history_offsets_order": ("--policy.history_offsets=[3,6,12]", dict(history_offsets=(3, 6, 12))),
     "flow_loss_weight": ("--policy.flow_loss_weight=-1", dict(flow_loss_weight=-1.0)),
     "flow_huber_delta": ("--policy.flow_huber_delta=0", dict(flow_huber_delta=0.0)),
     "grad_share_freq": ("--policy.grad_share_freq=-1", dict(grad_share_freq=-1)),
@@ -75,8 +87,8 @@ def test_the_cli_table_covers_every_check():
         TemporalFlowConfig._check_memory_fields)
     ours = source.count("raise TemporalFlowConfigError(") - 1  # the re-raise of pi05's checks is one row (pi05_memory_stride)
     assert "raise ValueError" not in source
-    # history_offsets has one raise for three rules (length: draccus itself refuses a 1-tuple for tuple[int, int])
-    assert len(CONFIG_CHECKS) == ours + 1 + 1, (ours, sorted(CONFIG_CHECKS))
+    # history_offsets has one raise for its rules, three rows here (repeated, not positive, not longest first)
+    assert len(CONFIG_CHECKS) == ours + 1 + 2, (ours, sorted(CONFIG_CHECKS))
     messages = [_expected_line(kw) for _, kw in CONFIG_CHECKS.values()]
     assert len(set(messages)) == len(messages)
 
