@@ -1,4 +1,5 @@
-"""Label every frame of a LeRobotDataset for rho in {8, 15}: episodes in parallel processes, resumable per episode,
+"""Label every frame of a LeRobotDataset for each rho of ``intervals`` (default {8, 15}; a policy's query offsets
+``history_offsets``, e.g. --intervals 12 6 3): episodes in parallel processes, resumable per episode,
 shardable across machines, merged into the sidecar (label_store.py)."""
 
 from __future__ import annotations

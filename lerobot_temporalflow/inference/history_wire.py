@@ -3,12 +3,12 @@
 LeRobot 0.7's chunk runners (``lerobot-policy-server``'s ``PolicyRunner``, local RTC) see one observation per
 chunk, so a server-side history cache would miss every tick in between. Instead the robot side keeps the history
 (it sees every control tick) and each request carries, next to the current observation, the history camera's
-frames at t-15 and t-8 as two more RGB features plus one bool feature marking frames before the episode start
-(as LeRobotDataset's ``_is_pad``). The observation is then self-contained: the chunk depends on nothing the
+frame at t-rho for every history offset rho (t-15 and t-8 for the paper's) as more RGB features, plus one bool
+feature marking frames before the episode start (as LeRobotDataset's ``_is_pad``). The observation is then self-contained: the chunk depends on nothing the
 server remembers, so repeated, idle or lost requests cannot corrupt the history.
 
-    <camera>.history.15, <camera>.history.8   (H, W, 3) uint8, the camera's own shape
-    <camera>.history_is_pad                   (2,) bool, prefix order (long offset first)
+    <camera>.history.15, <camera>.history.8   (H, W, 3) uint8, the camera's own shape (one per offset)
+    <camera>.history_is_pad                   (H,) bool, one per offset, prefix order (long offset first)
 """
 
 from dataclasses import replace
