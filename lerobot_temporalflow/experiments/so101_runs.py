@@ -25,6 +25,7 @@ from lerobot_temporalflow.experiments.cli_runs import (
     wilson_interval,
 )
 from lerobot_temporalflow.sim.so101_env import ENV_TYPE
+from lerobot_temporalflow.temporal.history_modes import history_mode as _history_mode
 from lerobot_temporalflow.video_backend import announce_video_backend, choose_video_backend
 
 # `lerobot-eval` resolves --env.type while parsing, after importing lerobot_policy_* plugins. If the installed
@@ -38,7 +39,7 @@ def history_flags(history_mode: str, memory: tuple[int, int] | None = None) -> l
     (memory_frames, memory_stride) of the pi05 + MEM rows (history_mode=mem); the tiny SigLIP has one layer, so
     MEM's space-time cadence is every layer."""
     flags = [f"--policy.history_mode={history_mode}"]
-    if (history_mode == "mem") != (memory is not None):
+    if _history_mode(history_mode).memory != (memory is not None):
         raise ValueError(f"history_mode={history_mode!r} with memory={memory!r}: mem rows need (frames, stride)")
     if memory is not None:
         frames, stride = memory

@@ -161,3 +161,24 @@ def test_the_history_cache_serves_three_offsets_as_the_full_pass(bundle):
     full, _ = rollout(policy, pre, "naive")
     assert prepared > 0  # replans past t = 12 read the background pass
     assert_equal_up_to_summation_order(fast, full, what="actions, async vs naive history cache")
+
+
+def test_the_robot_side_history_and_the_served_features_have_the_three_frames():
+    """The remote client's history (it sees every tick) and the server's feature specs, at t-12, t-6 and t-3."""
+    from lerobot.utils.feature_spec import FeatureSpec
+
+    from lerobot_temporalflow.inference.history_wire import history_feature_specs, history_frame_key, history_pad_key
+    from lerobot_temporalflow.inference.remote_client import RobotSideHistory
+
+    offsets = config().history_frame_offsets
+    history = RobotSideHistory(CAMERA, offsets)
+    for tick in range(14):
+        features, t = history.observe(np.full((4, 5, 3), tick, dtype=np.uint8))
+    assert t == 13 and features[history_pad_key(CAMERA)].tolist() == [False, False, False]
+    assert [int(features[history_frame_key(CAMERA, rho)][0, 0, 0]) for rho in offsets] == [1, 7, 10]
+    history.clear()
+    features, _ = history.observe(np.zeros((4, 5, 3), dtype=np.uint8))
+    assert features[history_pad_key(CAMERA)].tolist() == [True, True, True]
+    specs = history_feature_specs(FeatureSpec(CAMERA, (4, 5, 3), "uint8", "rgb", (), "camera/rgb"), offsets)
+    assert [s.name for s in specs] == history_feature_names(CAMERA, offsets)
+    assert specs[-1].shape == (3,)
