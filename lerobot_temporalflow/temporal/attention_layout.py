@@ -100,7 +100,7 @@ class LayoutRule:
     @functools.cached_property
     def matrix(self) -> Tensor:
         """(G, G) bool: rule[row_group, col_group] (host; callers never write to it)."""
-        rule = torch.zeros(self.n_groups, self.n_groups, dtype=torch.bool)
+        rule = torch.zeros(self.n_groups, self.n_groups, dtype=torch.bool, device="cpu")  # host, also under meta
         for row, cols in self.may_read().items():
             rule[row, sorted(cols)] = True
         return rule
