@@ -272,7 +272,6 @@ class TemporalFlowConfig(PI05Config):
             self.resolve_history_camera(cams, "the policy's input_features")
 
 
-
 def _whole_offsets(raw) -> tuple[tuple[int, ...], str | None]:
     """history_offsets as whole frame counts, and what is wrong with them (None: nothing).
 
