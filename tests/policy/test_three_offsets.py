@@ -15,7 +15,7 @@ from lerobot_temporalflow.constants import flow_key, flow_mask_key
 from lerobot_temporalflow.data.label_store import LabelStore
 from lerobot_temporalflow.data.labelling import label_dataset
 from lerobot_temporalflow.inference.history_wire import as_time_axis, history_feature_names
-from tests.data.data_fixtures import LIBERO_YAML, make_libero_like_dataset
+from lerobot_temporalflow.data.synthetic import LIBERO_YAML, make_libero_like_dataset
 from tests.inference.test_history_wire import as_request
 from tests.numerics import assert_equal_up_to_summation_order
 from tests.policy.tiny import tiny_config, training_dataset
