@@ -230,7 +230,7 @@ def eval_settings(root: Path, row: str, seed: int, a, names=tuple(EVAL_SETTINGS)
     """The final checkpoint of a finished row-seed under the EVAL_SETTINGS entries ``names`` (the trained setting is
     its eval stage's), each as the eval stage runs; kept as <row>_seed<k>_settings.json."""
     run = root / "runs" / row / f"seed{seed}"
-    kept = Path(a.results) / f"{row}_seed{seed}_settings.json" if a.results else None
+    kept = kept_result(a, row, seed, "_settings")
     found = json.loads(kept.read_text()) if kept is not None and kept.is_file() else {}
     ckpt = run / "train" / "checkpoints" / "last" / weights_dir(row)
     for name in names:
@@ -255,7 +255,7 @@ def success_curve(root: Path, row: str, seed: int, a) -> list[dict]:
     """Closed-loop success and replans the right way of every saved checkpoint of a trained row-seed (the curve
     against the training budget), each evaluated as the final one is; kept as <row>_seed<k>_curve.json."""
     run = root / "runs" / row / f"seed{seed}"
-    kept = Path(a.results) / f"{row}_seed{seed}_curve.json" if a.results else None
+    kept = kept_result(a, row, seed, "_curve")
     if kept is not None and kept.is_file():
         return json.loads(kept.read_text())
     curve = []
@@ -277,7 +277,7 @@ def offline_at(root: Path, row: str, seed: int, step: int, a) -> dict:
     """The held-out measures (measure_stage) of a row-seed's saved checkpoint at ``step`` of its training: where the
     row had got by then, on the same frames and draws as the final measure; kept as <row>_seed<k>_at<step>.json."""
     run = root / "runs" / row / f"seed{seed}"
-    kept = Path(a.results) / f"{row}_seed{seed}_at{step}.json" if a.results else None
+    kept = kept_result(a, row, seed, f"_at{step}")
     if kept is not None and kept.is_file():
         return json.loads(kept.read_text())
     ckpt = run / "train" / "checkpoints" / f"{step:06d}" / weights_dir(row)
@@ -396,9 +396,10 @@ def oracle_stage(root: Path, a) -> dict:
 ORACLE_RESULT = "single_frame_oracle.json"
 
 
-def kept_result(a, row: str, seed: int) -> Path | None:
-    """Where a finished row-seed's result is kept across machines and sessions (--results), or None."""
-    return Path(a.results) / f"{row}_seed{seed}.json" if a.results else None
+def kept_result(a, row: str, seed: int, kind: str = "") -> Path | None:
+    """Where a finished row-seed's result is kept across machines and sessions (--results), or None; ``kind`` names
+    the other kept measures of it ("_settings", "_curve", "_at<step>")."""
+    return Path(a.results) / f"{row}_seed{seed}{kind}.json" if a.results else None
 
 
 def row_seed(root: Path, row: str, seed: int, a) -> dict:

@@ -16,8 +16,8 @@ from tests.policy.make_reference_checkpoint import TASK_KEY, fixed_draws, machin
 REFERENCE = Path(__file__).parents[1] / "fixtures" / "reference_checkpoint"
 
 
-@pytest.fixture(scope="module")
-def computed():
+def load_reference():
+    """The kept checkpoint, its batch through its own preprocessor and the fixed draws."""
     from lerobot.policies.factory import make_pre_post_processors
 
     from lerobot_temporalflow import TemporalFlowPolicy
@@ -25,9 +25,14 @@ def computed():
     policy = TemporalFlowPolicy.from_pretrained(REFERENCE)
     pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(REFERENCE))
     kept = json.loads((REFERENCE / "reference.json").read_text())
-    raw = {**load_file(str(REFERENCE / "batch.safetensors")), **kept["strings"]}
-    batch = pre(raw)
+    batch = pre({**load_file(str(REFERENCE / "batch.safetensors")), **kept["strings"]})
     noise, time = fixed_draws(len(kept["strings"][TASK_KEY]), policy.config.chunk_size, policy.config.max_action_dim)
+    return policy, batch, noise, time, kept
+
+
+@pytest.fixture(scope="module")
+def computed():
+    policy, batch, noise, time, kept = load_reference()
     policy.train()
     losses = policy.losses(batch, noise=noise, time=time)
     policy.eval()
@@ -55,17 +60,10 @@ def test_the_reference_checkpoint_computes_what_it_computed_when_saved(computed)
 
 def test_the_comparison_refuses_a_changed_checkpoint(computed):
     """The comparison can fail: one parameter of the decoders moved by 1e-3 changes the decoded flow."""
-    from lerobot_temporalflow import TemporalFlowPolicy
-
-    policy = TemporalFlowPolicy.from_pretrained(REFERENCE)
-    got, want, kept = computed
+    _, want, _ = computed
+    policy, batch, noise, time, _ = load_reference()
     with torch.no_grad():
         next(policy.model.temporal.decoders["flow_8"].parameters()).add_(1e-3)
-    from lerobot.policies.factory import make_pre_post_processors
-
-    pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(REFERENCE))
-    batch = pre({**load_file(str(REFERENCE / "batch.safetensors")), **kept["strings"]})
-    noise, time = fixed_draws(len(kept["strings"][TASK_KEY]), policy.config.chunk_size, policy.config.max_action_dim)
     policy.train()
     moved = policy.losses(batch, noise=noise, time=time).predicted_flow[8].detach()
     with pytest.raises(AssertionError):

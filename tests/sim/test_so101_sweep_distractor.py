@@ -23,6 +23,7 @@ from lerobot_temporalflow.sim.so101_sweep import (  # noqa: E402
     scripted_joints,
     spinner_steps,
 )
+from tests.sim.test_so101_sweep import _experiment_module  # noqa: E402  the runner, imported as a module
 
 REPO = Path(__file__).resolve().parents[2]
 SEED = so101_sweep.episode_seeds(1, 7)[0]
@@ -242,15 +243,6 @@ def test_unknown_distractors_are_refused_and_lerobot_eval_can_run_anticorrelated
         assert not np.array_equal(obs["observation.images.front"][0], without["pixels"][CAMERA])
     finally:
         vec.close()
-
-
-def _experiment_module():
-    sys.path.insert(0, str(REPO / "examples"))
-    try:
-        import so101_sweep_experiment as exp
-    finally:
-        sys.path.remove(str(REPO / "examples"))
-    return exp
 
 
 def _result(row, seed, loss, anti_loss=None, flags=(True, True, False, True, True, True, False),
