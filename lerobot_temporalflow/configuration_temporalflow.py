@@ -9,7 +9,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
-from .constants import is_flow_label_key
+from .constants import FLOW_INTERVALS, is_flow_label_key
 from .temporal.history_modes import HISTORY_MODES, HistoryMode, history_mode as _history_mode
 
 MODEL_SIZES = ("full", "small", "tiny")
@@ -32,7 +32,7 @@ class TemporalFlowConfig(PI05Config):
     # Temporal pathway ------------------------------------------------------------------------------------------
     # History offsets in frames, longest first: V15 = frame t-15, V8 = frame t-8 (paper §III-A, 16-step chunks). Any
     # number >= 1 of distinct positive offsets, e.g. (12, 6, 3): frame V_rho and query q_rho per offset rho.
-    history_offsets: tuple[int, ...] = (15, 8)
+    history_offsets: tuple[int, ...] = FLOW_INTERVALS
     # Camera key giving history frames and flow labels (the head camera). None: the first camera of the dataset.
     history_camera: str | None = None
     # Table III rows (temporal/history_modes.py): queries (a query per offset: Q8+Q15, ours) | q8_only (the shortest
@@ -123,11 +123,13 @@ class TemporalFlowConfig(PI05Config):
                 f"grad_share_freq={self.grad_share_freq}: must be >= 0 (0 turns the measurement off)")
         if self.uses_history and self.n_action_steps != self.history_offsets[0] + 1:
             logging.warning(
-                "n_action_steps=%d but history_offsets=%s assume %d-step chunks (paper: t-15 and t-8 are the start "
-                "and midpoint of the previous 16-step chunk); history still works, the offsets just lose that meaning",
+                "n_action_steps=%d but history_offsets=%s assume %d-step chunks (the longest offset, t-%d, is the "
+                "first step of the previous chunk, as t-15 of a 16-step chunk in the paper); history still works, "
+                "the offsets just lose that meaning",
                 self.n_action_steps,
-                self.history_offsets,
+                list(self.history_offsets),
                 self.history_offsets[0] + 1,
+                self.history_offsets[0],
             )
         if self.tokenizer_name is None:
             self.tokenizer_name = PALIGEMMA_TOKENIZER if self.model_size == "full" else CHAR_TOKENIZER

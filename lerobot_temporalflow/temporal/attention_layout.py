@@ -32,6 +32,7 @@ from enum import IntEnum
 import torch
 from torch import Tensor
 
+from ..constants import FLOW_INTERVALS
 from .history_modes import HISTORY_MODES, history_mode
 
 __all__ = ["HISTORY_MODES", "LayoutRule", "TokenGroup", "TokenLayout", "as_rule", "build_attention_mask",
@@ -115,7 +116,7 @@ class LayoutRule:
         return f"{'q' if is_query else 'V'}{self.rhos[slot]}"
 
 
-PAPER_OFFSETS = (15, 8)  # the paper's (long, short), TemporalFlowConfig.history_offsets' default
+PAPER_OFFSETS = FLOW_INTERVALS  # the paper's (long, short), TemporalFlowConfig.history_offsets' default
 
 
 def paper_rule(mode: str) -> LayoutRule:

@@ -155,6 +155,22 @@ def test_warns_when_n_action_steps_not_chunk_aligned(caplog):
     with caplog.at_level(logging.WARNING):
         tiny_config(n_action_steps=16)
     assert "n_action_steps" not in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):  # the warning names the configured offsets, not the paper's pair
+        tiny_config(history_offsets=(12, 6, 3), n_action_steps=16)
+    assert "history_offsets=[12, 6, 3] assume 13-step chunks (the longest offset, t-12," in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        tiny_config(history_offsets=(12, 6, 3), n_action_steps=13)
+    assert "n_action_steps" not in caplog.text
+
+
+def test_the_paper_offsets_are_written_once():
+    from lerobot_temporalflow.configuration_temporalflow import TemporalFlowConfig
+    from lerobot_temporalflow.constants import FLOW_INTERVALS
+    from lerobot_temporalflow.temporal.attention_layout import PAPER_OFFSETS
+
+    assert TemporalFlowConfig.history_offsets is FLOW_INTERVALS is PAPER_OFFSETS == (15, 8)
 
 
 def test_missing_history_camera_is_an_error(tiny_dataset):
