@@ -104,3 +104,38 @@ class Camera:
         if not self.per_frame:
             return self
         return Camera(self.K, self.width, self.height, self.T_cam_from_base[idx], self.transform, self.znear)
+
+
+def mujoco_camera_calibration(model, camera: str, width: int, height: int, base_body: str | None = None) -> dict:
+    """``fovy_deg``, ``K`` (fovy_intrinsics at width x height), ``T_cam_from_base`` (OpenCV axes), ``width`` and
+    ``height`` of the MuJoCo camera ``camera`` of a compiled model, at its initial qpos: what an embodiment file's
+    ``camera:`` block holds for a simulator's camera.
+
+    MuJoCo's camera looks down its -z with +y up; OpenCV's looks down +z with y down: R_cv = R_mj diag(1, -1, -1).
+    The poses are read after mj_kinematics and mj_camlight (cam_xpos/xmat, and a targetbody camera's orientation,
+    exist only after camlight). ``base_body``: the body whose frame the robot's model is posed in; None when that is
+    the world (the camera pose's inverse is then returned as is, not multiplied by an identity).
+    """
+    import mujoco
+
+    d = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, d)
+    mujoco.mj_camlight(model, d)
+    cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+    if cam < 0:
+        raise ValueError(f"model has no camera {camera!r}")
+    T_world_cam = np.eye(4)
+    T_world_cam[:3, :3] = d.cam_xmat[cam].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0])
+    T_world_cam[:3, 3] = d.cam_xpos[cam]
+    T_cam_from_base = np.linalg.inv(T_world_cam)
+    if base_body is not None:
+        base = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, base_body)
+        if base < 0:
+            raise ValueError(f"model has no body {base_body!r}")
+        T_world_base = np.eye(4)
+        T_world_base[:3, :3] = d.xmat[base].reshape(3, 3)
+        T_world_base[:3, 3] = d.xpos[base]
+        T_cam_from_base = T_cam_from_base @ T_world_base
+    fovy = float(model.cam_fovy[cam])
+    return {"fovy_deg": fovy, "K": fovy_intrinsics(fovy, width, height), "T_cam_from_base": T_cam_from_base,
+            "width": width, "height": height}

@@ -43,6 +43,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 import numpy as np
 
 from lerobot_temporalflow.data.label_store import atomic_directory
+from lerobot_temporalflow.flow.camera import mujoco_camera_calibration
 from lerobot_temporalflow.shipped_configs import shipped_config
 from lerobot_temporalflow.sim.aloha_scripted import SCRIPTS
 
@@ -248,21 +249,15 @@ def dry_run(task: str, seeds, duration: int = DURATION) -> list[dict]:
 
 # ----------------------------------------------------------------------------------------------- calibration
 def top_camera_calibration(task: str = "transfer_cube") -> dict:
-    """fovy and T_cam_from_base (OpenCV axes) of gym-aloha's `top` camera, read from the compiled joint-task model.
+    """fovy, K and T_cam_from_base (OpenCV axes) of gym-aloha's `top` camera, read from the compiled joint-task model
+    (flow.camera.mujoco_camera_calibration).
 
     The robot's frame is the world: the two arms' bases (`vx300s_left`, `vx300s_right`) are children of the world
     body. `top` is a targetbody camera, so its orientation exists only after MuJoCo's camlight pass."""
     import mujoco
 
     m = mujoco.MjModel.from_xml_path(str(assets_dir() / _task(task).joint_xml))
-    d = mujoco.MjData(m)
-    mujoco.mj_kinematics(m, d)
-    mujoco.mj_camlight(m, d)
-    c = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, CAMERA)
-    Twc = np.eye(4)
-    Twc[:3, :3] = d.cam_xmat[c].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0])  # MuJoCo camera (-z fwd, y up) -> OpenCV
-    Twc[:3, 3] = d.cam_xpos[c]
-    return {"fovy_deg": float(m.cam_fovy[c]), "width": WIDTH, "height": HEIGHT, "T_cam_from_base": np.linalg.inv(Twc)}
+    return mujoco_camera_calibration(m, CAMERA, WIDTH, HEIGHT)
 
 
 def calibration_yaml_block() -> str:

@@ -30,6 +30,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 import numpy as np
 
 from lerobot_temporalflow.data.label_store import atomic_directory
+from lerobot_temporalflow.flow.camera import mujoco_camera_calibration
 from lerobot_temporalflow.sim.so101_env import (
     ACTION_NAMES,
     ACTION_SCALE,
@@ -72,31 +73,9 @@ def dataset_features(height: int = IMAGE_SIZE, width: int = IMAGE_SIZE) -> dict:
 
 # ----------------------------------------------------------------------------------------------- calibration
 def front_camera_calibration(model, width: int = IMAGE_SIZE, height: int = IMAGE_SIZE) -> dict:
-    """K and T_cam_from_base (OpenCV axes) of the MJCF's `front` camera, read from a compiled model.
-
-    MuJoCo's camera looks down its -z with +y up; OpenCV's looks down +z with y down: R_cv = R_mj diag(1, -1, -1).
-    Intrinsics are MuJoCo's fovy pinhole (vertical fovy, square pixels, principal point at the centre).
-    """
-    import mujoco
-
-    d = mujoco.MjData(model)
-    mujoco.mj_kinematics(model, d)
-    mujoco.mj_camlight(model, d)  # cam_xpos/xmat are only filled by camlight
-    cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, CAMERA)
-    base = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "base")
-    if cam < 0 or base < 0:
-        raise ValueError(f"model has no camera {CAMERA!r} or body 'base'")
-    T_world_cam = np.eye(4)
-    T_world_cam[:3, :3] = d.cam_xmat[cam].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0])
-    T_world_cam[:3, 3] = d.cam_xpos[cam]
-    T_world_base = np.eye(4)
-    T_world_base[:3, :3] = d.xmat[base].reshape(3, 3)
-    T_world_base[:3, 3] = d.xpos[base]
-    fovy = float(model.cam_fovy[cam])
-    f = 0.5 * height / np.tan(np.deg2rad(fovy) / 2)
-    K = np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
-    return {"fovy_deg": fovy, "K": K, "T_cam_from_base": np.linalg.inv(T_world_cam) @ T_world_base,
-            "width": width, "height": height}
+    """K and T_cam_from_base (OpenCV axes) of the MJCF's `front` camera, read from a compiled model, in the frame of
+    the arm's `base` body (flow.camera.mujoco_camera_calibration)."""
+    return mujoco_camera_calibration(model, CAMERA, width, height, base_body="base")
 
 
 def embodiment_yaml_text(calib: dict) -> str:
