@@ -8,14 +8,13 @@ positive; it exists to exercise the plumbing, not to be solved.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
-from gymnasium.envs.registration import registry as gym_registry
-from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
-from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
+
+from lerobot_temporalflow.sim.env_config import SimEnvConfig, register_gym_env
 
 GYM_ID = "temporalflow/Toy-v0"
 HEAD_HW, WRIST_HW, DIM = (60, 80), (32, 32), 6
@@ -71,41 +70,19 @@ class ToyEnv(gym.Env):
         return self._head()
 
 
-if GYM_ID not in gym_registry:
-    gym.register(id=GYM_ID, entry_point=ToyEnv)
+register_gym_env(GYM_ID, ToyEnv)
 
 
 @EnvConfig.register_subclass("temporalflow_toy")
 @dataclass
-class TemporalFlowToyEnv(EnvConfig):
+class TemporalFlowToyEnv(SimEnvConfig):
+    GYM_ID = GYM_ID
+    CAMERAS = {"head": HEAD_HW, "wrist": WRIST_HW}
+    STATE_DIM = ACTION_DIM = DIM
+
     task: str | None = "Toy-v0"
     fps: int = 10
     episode_length: int = 40
-    features: dict[str, PolicyFeature] = field(
-        default_factory=lambda: {
-            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(DIM,)),
-            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(DIM,)),
-            "pixels/head": PolicyFeature(type=FeatureType.VISUAL, shape=(*HEAD_HW, 3)),
-            "pixels/wrist": PolicyFeature(type=FeatureType.VISUAL, shape=(*WRIST_HW, 3)),
-        }
-    )
-    features_map: dict[str, str] = field(
-        default_factory=lambda: {
-            ACTION: ACTION,
-            "agent_pos": OBS_STATE,
-            "pixels/head": f"{OBS_IMAGES}.head",
-            "pixels/wrist": f"{OBS_IMAGES}.wrist",
-        }
-    )
 
-    @property
-    def package_name(self) -> str:
-        return __name__  # importing this module registers GYM_ID (also in AsyncVectorEnv workers)
-
-    @property
-    def gym_id(self) -> str:
-        return GYM_ID
-
-    @property
-    def gym_kwargs(self) -> dict:
-        return {"episode_length": self.episode_length, "max_episode_steps": self.episode_length}
+    def env_kwargs(self) -> dict:
+        return {"episode_length": self.episode_length}

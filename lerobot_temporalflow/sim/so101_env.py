@@ -23,15 +23,13 @@ checks the labels' silhouette against both models' segmentation.
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
-from gymnasium.envs.registration import registry as gym_registry
-from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
-from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
+
+from lerobot_temporalflow.sim.env_config import SimEnvConfig, register_gym_env
 
 GYM_ID = "temporalflow/SO101PickPlaceGoal-v0"
 ENV_TYPE = "so101_pickplace"
@@ -282,59 +280,54 @@ def _entry_point(**kwargs):
     return make_goal_env_class()(**kwargs)
 
 
-if GYM_ID not in gym_registry:
-    gym.register(id=GYM_ID, entry_point=_entry_point, max_episode_steps=EPISODE_LENGTH)
+register_gym_env(GYM_ID, _entry_point, max_episode_steps=EPISODE_LENGTH)
+
+
+@dataclass
+class SO101FrontCameraEnvConfig(SimEnvConfig):
+    """The options every env of the pick scene's `front` camera shares (so101_pickplace, so101_sweep): its frames at
+    ``observation_height`` x ``observation_width``. Not an env type itself."""
+
+    CAMERAS = {CAMERA: (IMAGE_SIZE, IMAGE_SIZE)}
+
+    observation_height: int = IMAGE_SIZE
+    observation_width: int = IMAGE_SIZE
+
+    def validate(self) -> None:
+        if self.observation_height <= 0 or self.observation_width <= 0:
+            raise ValueError(
+                f"observation_height/width must be positive, got {self.observation_height}x{self.observation_width}"
+            )
+
+    def camera_shapes(self) -> dict[str, tuple[int, int]]:
+        return {CAMERA: (self.observation_height, self.observation_width)}
+
+    def env_kwargs(self) -> dict:
+        return {"observation_height": self.observation_height, "observation_width": self.observation_width}
 
 
 @EnvConfig.register_subclass(ENV_TYPE)
 @dataclass
-class SO101PickPlaceEnv(EnvConfig):
+class SO101PickPlaceEnv(SO101FrontCameraEnvConfig):
     """`--env.type=so101_pickplace`: the dataset keys of `record_so101_dataset`, no rename map needed."""
+
+    GYM_ID = GYM_ID
+    STATE_DIM, ACTION_DIM = STATE_DIM, ACTION_DIM
 
     task: str | None = "SO101PickPlaceGoal-v0"
     fps: int = FPS
     episode_length: int = EPISODE_LENGTH
-    observation_height: int = IMAGE_SIZE
-    observation_width: int = IMAGE_SIZE
     random_block_position: bool = True
     action_scale: float = ACTION_SCALE
     # None: block and goal anywhere in the package's sampling box; a number: within that many metres of the fixed
     # scene (see MAX_SPAWN_JITTER). Must match the recording's (meta/so101_recording.json env.spawn_jitter).
     spawn_jitter: float | None = None
-    features: dict[str, PolicyFeature] = field(
-        default_factory=lambda: {
-            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,)),
-            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,)),
-            f"pixels/{CAMERA}": PolicyFeature(type=FeatureType.VISUAL, shape=(IMAGE_SIZE, IMAGE_SIZE, 3)),
-        }
-    )
-    features_map: dict[str, str] = field(
-        default_factory=lambda: {
-            ACTION: ACTION,
-            "agent_pos": OBS_STATE,
-            f"pixels/{CAMERA}": f"{OBS_IMAGES}.{CAMERA}",
-        }
-    )
 
-    def __post_init__(self):
-        if self.observation_height <= 0 or self.observation_width <= 0:
-            raise ValueError(
-                f"observation_height/width must be positive, got {self.observation_height}x{self.observation_width}"
-            )
+    def validate(self) -> None:
+        super().validate()
         if self.action_scale <= 0:
             raise ValueError(f"action_scale must be positive, got {self.action_scale}")
         check_spawn_jitter(self.spawn_jitter)
-        self.features[f"pixels/{CAMERA}"] = PolicyFeature(
-            type=FeatureType.VISUAL, shape=(self.observation_height, self.observation_width, 3)
-        )
-
-    @property
-    def package_name(self) -> str:
-        return __name__  # importing this module registers GYM_ID (also inside AsyncVectorEnv workers)
-
-    @property
-    def gym_id(self) -> str:
-        return GYM_ID
 
     def sim_settings(self) -> dict:
         """LeRobot's gym settings with the recordings' state and action names: `--robot.type=sim` then declares
@@ -342,13 +335,6 @@ class SO101PickPlaceEnv(EnvConfig):
         state_<i>/command_<i>)."""
         return {**super().sim_settings(), "state_names": tuple(STATE_NAMES), "action_names": tuple(ACTION_NAMES)}
 
-    @property
-    def gym_kwargs(self) -> dict:
-        return {
-            "observation_height": self.observation_height,
-            "observation_width": self.observation_width,
-            "random_block_position": self.random_block_position,
-            "action_scale": self.action_scale,
-            "spawn_jitter": self.spawn_jitter,
-            "max_episode_steps": self.episode_length,
-        }
+    def env_kwargs(self) -> dict:
+        return {**super().env_kwargs(), "random_block_position": self.random_block_position,
+                "action_scale": self.action_scale, "spawn_jitter": self.spawn_jitter}

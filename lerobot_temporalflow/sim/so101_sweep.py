@@ -48,12 +48,10 @@ os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
-from gymnasium.envs.registration import registry as gym_registry  # noqa: E402
-from lerobot.configs import FeatureType, PolicyFeature  # noqa: E402
 from lerobot.envs.configs import EnvConfig  # noqa: E402
-from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE  # noqa: E402
 
-from lerobot_temporalflow.sim.so101_env import CAMERA, JOINT_NAMES  # noqa: E402
+from lerobot_temporalflow.sim.env_config import register_gym_env  # noqa: E402
+from lerobot_temporalflow.sim.so101_env import CAMERA, JOINT_NAMES, SO101FrontCameraEnvConfig  # noqa: E402
 
 GYM_ID = "temporalflow/SO101Sweep-v0"
 ENV_TYPE = "so101_sweep"
@@ -311,61 +309,35 @@ class SO101SweepEnv(gym.Env):
             self._renderer = None
 
 
-if GYM_ID not in gym_registry:
-    gym.register(id=GYM_ID, entry_point=SO101SweepEnv, max_episode_steps=EPISODE_LENGTH)
+register_gym_env(GYM_ID, SO101SweepEnv, max_episode_steps=EPISODE_LENGTH)
 
 
 @EnvConfig.register_subclass(ENV_TYPE)
 @dataclass
-class SO101SweepEnvConfig(EnvConfig):
+class SO101SweepEnvConfig(SO101FrontCameraEnvConfig):
     """`--env.type=so101_sweep`: the dataset keys of `record_sweep_dataset`, no rename map needed."""
+
+    GYM_ID = GYM_ID
+    STATE_DIM = ACTION_DIM = len(JOINT_NAMES)
 
     task: str | None = "SO101Sweep-v0"
     fps: int = FPS
     episode_length: int = EPISODE_LENGTH
-    observation_height: int = IMAGE_SIZE
-    observation_width: int = IMAGE_SIZE
     # a JSON-lines file every finished episode's pan trace is appended to (replan_directions reads it); "" for none
     rollout_log: str = ""
     # the spinner in the head camera (DISTRACTORS): "" none, "correlated" (as the distractor training data),
     # "anticorrelated" (the motion cue flipped), "independent"
     distractor: str = ""
-    features: dict[str, PolicyFeature] = field(
-        default_factory=lambda: {
-            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(len(JOINT_NAMES),)),
-            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(len(JOINT_NAMES),)),
-            f"pixels/{CAMERA}": PolicyFeature(type=FeatureType.VISUAL, shape=(IMAGE_SIZE, IMAGE_SIZE, 3)),
-        }
-    )
-    features_map: dict[str, str] = field(
-        default_factory=lambda: {ACTION: ACTION, "agent_pos": OBS_STATE, f"pixels/{CAMERA}": f"{OBS_IMAGES}.{CAMERA}"}
-    )
 
-    def __post_init__(self):
-        if self.observation_height <= 0 or self.observation_width <= 0:
-            raise ValueError(
-                f"observation_height/width must be positive, got {self.observation_height}x{self.observation_width}"
-            )
+    def validate(self) -> None:
+        super().validate()
         check_distractor(self.distractor)
         if self.episode_length < TOTAL_STROKES * STROKE_FRAMES:
             raise ValueError(f"episode_length={self.episode_length}: the sweep needs {TOTAL_STROKES * STROKE_FRAMES} "
                              "steps at the demonstrations' speed")
-        self.features[f"pixels/{CAMERA}"] = PolicyFeature(
-            type=FeatureType.VISUAL, shape=(self.observation_height, self.observation_width, 3)
-        )
 
-    @property
-    def package_name(self) -> str:
-        return __name__  # importing this module registers GYM_ID (also inside AsyncVectorEnv workers)
-
-    @property
-    def gym_id(self) -> str:
-        return GYM_ID
-
-    @property
-    def gym_kwargs(self) -> dict:
-        kwargs = {"observation_height": self.observation_height, "observation_width": self.observation_width,
-                  "max_episode_steps": self.episode_length}
+    def env_kwargs(self) -> dict:
+        kwargs = super().env_kwargs()
         if self.rollout_log:
             kwargs["rollout_log"] = self.rollout_log
         if self.distractor:
