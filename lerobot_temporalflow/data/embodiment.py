@@ -525,3 +525,103 @@ def _pose_section(sec, err, known, number, matrix) -> PoseSource:
         rotation_link=str(sec.get("rotation_link", sec["position_link"])),
         posture=tuple((str(j), number(f"joints_from_pose.posture.{j}", v)) for j, v in post.items()),
         posture_weight=weight, **limits)
+
+
+# --------------------------------------------------------------------------------------------------- writing
+def yaml_number(v) -> str:
+    """A number as every generated embodiment file writes it: 12 significant digits (a calibration read from a
+    simulator is exact to ~1e-16, the checks of these files ask 1e-9), integers without a point, no negative zero,
+    a point before any exponent (YAML 1.1, PyYAML's, reads `1e-05` as a string)."""
+    if isinstance(v, (bool, np.bool_)):
+        raise TypeError(f"yaml_number: {v!r} is a bool, not a number")
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if not math.isfinite(v):
+        raise ValueError(f"yaml_number: {v!r} is not a finite number")
+    s = f"{float(v) + 0.0:.12g}"
+    return s.replace("e", ".0e") if "e" in s and "." not in s else s
+
+
+def _yaml_scalar(v) -> str:
+    if v is None:
+        return "null"
+    if isinstance(v, (bool, np.bool_)):
+        return "true" if v else "false"
+    if isinstance(v, (int, float, np.integer, np.floating)):
+        return yaml_number(v)
+    s = str(v)
+    # plain where YAML reads it back as this string in both block and flow context, else JSON's quoting (valid YAML)
+    try:
+        plain = bool(s) and yaml.safe_load(f"k: {s}") == {"k": s} and yaml.safe_load(f"[{s}]") == [s]
+    except yaml.YAMLError:
+        plain = False
+    return s if plain else json.dumps(s)
+
+
+def _yaml_flow(v) -> str:
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{_yaml_scalar(k)}: {_yaml_flow(x)}" for k, x in v.items()) + "}"
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return "[" + ", ".join(_yaml_flow(x) for x in v) + "]"
+    return _yaml_scalar(v)
+
+
+def _is_matrix(v) -> bool:
+    return (isinstance(v, np.ndarray) and v.ndim == 2) or (
+        isinstance(v, (list, tuple)) and len(v) > 0 and all(isinstance(r, (list, tuple, np.ndarray)) for r in v))
+
+
+def _as_read(v):
+    """`v` as yaml.safe_load reads back what dump_embodiment writes of it (numbers through yaml_number)."""
+    if isinstance(v, dict):
+        return {str(k): _as_read(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return [_as_read(x) for x in v]
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
+        return v if isinstance(v, (bool, str)) or v is None else str(v)
+    return yaml.safe_load(yaml_number(v))
+
+
+def dump_embodiment(entries: dict, *, header: str = "", comments: dict[str, str] | None = None,
+                    trailing: dict[str, str] | None = None) -> str:
+    """The text of an embodiment file (or of some of its sections), the one writer of the generated ones.
+
+    ``entries``: the file's top-level entries in order (``name``, ``robot``, ``joints``, ``camera``, ``labels``), a blank
+    line apart; a mapping is a block section whose entries are written flow-style, except a 2-D matrix, written as a
+    block list of rows. Numbers: yaml_number. ``header``: comment lines at the top. ``comments[path]``: comment lines
+    above the entry at ``path`` (``"joints"``, ``"camera.T_cam_from_base"``); ``trailing[path]``: a comment after its
+    value. The text is read back before it is returned: what it holds is ``entries`` to 12 digits.
+    """
+    comments, trailing = comments or {}, trailing or {}
+
+    def comment(text: str, indent: str) -> list[str]:
+        return [f"{indent}# {line}".rstrip() for line in text.splitlines()]
+
+    def entry(path: str, key, value, indent: str) -> list[str]:
+        out = comment(comments[path], indent) if path in comments else []
+        after = f"   # {trailing[path]}" if path in trailing else ""
+        if isinstance(value, dict) and not indent:
+            out.append(f"{_yaml_scalar(key)}:{after}")
+            for k, v in value.items():
+                out += entry(f"{path}.{k}", k, v, indent + "  ")
+        elif _is_matrix(value):
+            out.append(f"{indent}{_yaml_scalar(key)}:{after}")
+            out += [f"{indent}  - {_yaml_flow(row)}" for row in value]
+        else:
+            out.append(f"{indent}{_yaml_scalar(key)}: {_yaml_flow(value)}{after}")
+        return out
+
+    blocks = ["\n".join(entry(str(k), k, v, "")) for k, v in entries.items()]
+    text = "\n".join(comment(header, "")) + "\n" if header else ""
+    text += "\n\n".join(blocks) + "\n"
+    if yaml.safe_load(text) != _as_read(entries):
+        raise ValueError(f"dump_embodiment: the text does not read back as the entries:\n{text}")
+    return text
+
+
+def camera_entries(key: str, calibration: dict, image_ops=()) -> dict:
+    """An embodiment file's ``camera:`` section for a calibration with ``width``, ``height``, ``fovy_deg`` and
+    ``T_cam_from_base`` (flow.camera.mujoco_camera_calibration's, or a simulator's own readout)."""
+    return {"key": key, "width": calibration["width"], "height": calibration["height"],
+            "fovy_deg": calibration["fovy_deg"], "T_cam_from_base": calibration["T_cam_from_base"],
+            "image_ops": list(image_ops)}

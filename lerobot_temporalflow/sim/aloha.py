@@ -42,6 +42,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
 import numpy as np
 
+from lerobot_temporalflow.data.embodiment import camera_entries, dump_embodiment
 from lerobot_temporalflow.data.label_store import atomic_directory
 from lerobot_temporalflow.flow.camera import mujoco_camera_calibration
 from lerobot_temporalflow.shipped_configs import shipped_config
@@ -261,10 +262,8 @@ def top_camera_calibration(task: str = "transfer_cube") -> dict:
 
 
 def calibration_yaml_block() -> str:
-    cal = top_camera_calibration()
-    rows = ",\n    ".join(str([round(float(v), 12) + 0.0 for v in r]) for r in cal["T_cam_from_base"])
-    return (f"camera:\n  key: {CAMERA_KEY}\n  width: {WIDTH}\n  height: {HEIGHT}\n  fovy_deg: {cal['fovy_deg']:g}\n"
-            f"  T_cam_from_base: [\n    {rows}]\n  image_ops: []\n")
+    """The `camera:` block of configs/embodiments/aloha_top.yaml, read from gym-aloha's model."""
+    return dump_embodiment({"camera": camera_entries(CAMERA_KEY, top_camera_calibration())})
 
 
 # ----------------------------------------------------------------------------------------------- dataset

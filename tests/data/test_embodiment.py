@@ -173,3 +173,32 @@ def test_every_shipped_embodiment_and_the_generators_use_known_keys(tmp_path):
     (tmp_path / "so101.yaml").write_text(
         so101.embodiment_yaml_text({"width": 128, "height": 128, "fovy_deg": 45.0, "T_cam_from_base": np.eye(4)}))
     assert Embodiment.load(tmp_path / "so101.yaml").camera_key == "observation.images.front"
+
+
+
+def test_dump_embodiment_writes_numbers_one_way_and_reads_back_what_it_was_given():
+    from lerobot_temporalflow.data.embodiment import dump_embodiment, yaml_number
+
+    # 12 significant digits, integers without a point, no negative zero, a point before an exponent (PyYAML reads
+    # `1e-05` as a string)
+    assert [yaml_number(v) for v in (45.0, -0.0, 0.1, 1e-5, 2.34600250264e-17, 128, np.float32(0.5))] == [
+        "45", "0", "0.1", "1.0e-05", "2.34600250264e-17", "128", "0.5"]
+    assert yaml.safe_load(yaml_number(1e-5)) == 1e-5
+    with pytest.raises(ValueError, match="not a finite number"):
+        yaml_number(float("nan"))
+    T = np.array([[1.0, -0.0, 0, 0.1234567890123456], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    entries = {"name": "toy", "robot": {"urdf": "pkg://some_pkg/robot.urdf"},
+               "joints": {"a/b": {"key": "observation.state", "index": 0}, "c": {"value": -1e-7}},
+               "camera": {"key": "observation.images.top", "width": 64, "height": 48, "fovy_deg": 60.0,
+                          "T_cam_from_base": T, "image_ops": []},
+               "labels": {"cull": True, "note": "a: b", "other": "true", "none": None}}
+    text = dump_embodiment(entries, header="line one\nline two", comments={"joints": "why", "camera.width": "px"},
+                           trailing={"joints.c": "held", "camera.image_ops": "as rendered"})
+    assert text.splitlines()[:4] == ["# line one", "# line two", "name: toy", ""]
+    assert "# why\njoints:\n  a/b: {key: observation.state, index: 0}\n  c: {value: -1.0e-07}   # held\n" in text
+    assert "  # px\n  width: 64\n" in text and "  image_ops: []   # as rendered\n" in text
+    assert "  T_cam_from_base:\n    - [1, 0, 0, 0.123456789012]\n    - [0, 1, 0, 0]\n" in text
+    back = yaml.safe_load(text)
+    assert back["labels"] == {"cull": True, "note": "a: b", "other": "true", "none": None}  # quoted where needed
+    np.testing.assert_allclose(back["camera"]["T_cam_from_base"], T, rtol=5e-12, atol=0)  # half a 12th digit
+    assert back["joints"]["c"] == {"value": -1e-7} and back["robot"]["urdf"] == "pkg://some_pkg/robot.urdf"
