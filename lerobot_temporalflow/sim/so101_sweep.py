@@ -51,13 +51,17 @@ import numpy as np  # noqa: E402
 from lerobot.envs.configs import EnvConfig  # noqa: E402
 
 from lerobot_temporalflow.sim.env_config import register_gym_env  # noqa: E402
-from lerobot_temporalflow.sim.so101_env import CAMERA, JOINT_NAMES, SO101FrontCameraEnvConfig  # noqa: E402
+from lerobot_temporalflow.sim.so101_env import (  # noqa: E402
+    CAMERA,
+    IMAGE_SIZE,  # the front camera's default size, SO101FrontCameraEnvConfig's
+    JOINT_NAMES,
+    SO101FrontCameraEnvConfig,
+)
 
 GYM_ID = "temporalflow/SO101Sweep-v0"
 ENV_TYPE = "so101_sweep"
 TASK = "sweep the arm from side to side four times"
 FPS = 10
-IMAGE_SIZE = 128
 CAMERA_KEY = f"observation.images.{CAMERA}"
 STROKE_FRAMES = 20  # one end to the other: 2 s at 10 fps; t-8 and t-15 lie inside the current or the last stroke
 N_STROKES = 4  # the scored strokes: left end -> right -> left -> right -> left
