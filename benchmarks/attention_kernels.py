@@ -67,11 +67,10 @@ class Bench:
         model = self.policy.model
         self.policy.eval()
         with torch.no_grad():
-            images, img_masks, tokens, masks, history = self.policy._model_inputs(one)
-            self.prefix_inputs = (images, img_masks, tokens, masks)
-            self.frames = [model.prepare_history_frame(history.features[:, slot], rho)
+            self.inputs = self.policy.model_inputs(one)
+            self.frames = [model.prepare_history_frame(self.inputs.history.features[:, slot], rho)
                            for slot, rho in enumerate(self.policy.config.history_frame_offsets)]
-            _, kv, pads, groups = model.encode_prefix_cached(*self.prefix_inputs, self.frames)
+            _, kv, pads, groups = model.encode_prefix_cached(self.inputs, self.frames)
             self.cache = model.action_readable_cache(kv, pads, groups)
         g = torch.Generator().manual_seed(1)
         shape = (1, self.policy.config.chunk_size, self.policy.config.max_action_dim)
@@ -87,7 +86,7 @@ class Bench:
     @torch.no_grad()
     def prefix(self):
         self.policy.eval()
-        self.policy.model.encode_prefix_cached(*self.prefix_inputs, self.frames)
+        self.policy.model.encode_prefix_cached(self.inputs, self.frames)
 
     @torch.no_grad()
     def denoise(self):

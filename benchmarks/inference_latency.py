@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from dataclasses import replace
 
 import torch
 
@@ -104,30 +105,30 @@ def components(policy, batch, reps: int, device: str) -> dict[str, float]:
     from lerobot_temporalflow.temporal_model import History
 
     model, cfg = policy.model, policy.config
-    images, img_masks, tokens, masks, _ = policy._model_inputs(batch)
     frame = to_siglip_input(batch[HEAD], cfg.image_resolution)
     feats = model.embed_history_frame(frame)
+    # every history frame is the current one: (1, N, D) -> (1, H, N, D), all valid
     history = History(torch.stack([feats] * len(cfg.history_frame_offsets), 1),
                       torch.zeros(1, len(cfg.history_frame_offsets), dtype=torch.bool, device=device))
+    inputs = replace(policy.model_inputs(batch), history=history)  # a single frame: the history is ours
     t_frame = timed(lambda: model.embed_history_frame(frame), reps, device)
-    t_vision = timed(lambda: [model.paligemma_with_expert.embed_image(img) for img in images], reps, device)
-    t_prefix = timed(lambda: model.encode_prefix(images, img_masks, tokens, masks, history), reps, device)
+    t_vision = timed(lambda: [model.paligemma_with_expert.embed_image(img) for img in inputs.images], reps, device)
+    t_prefix = timed(lambda: model.encode_prefix(inputs), reps, device)
     prepared = [model.prepare_history_frame(feats, rho) for rho in cfg.history_frame_offsets]
     t_pass = timed(lambda: model.prepare_history_frame(feats, cfg.history_frame_offsets[0]), reps, device)
-    t_cached = timed(lambda: model.encode_prefix_cached(images, img_masks, tokens, masks, prepared), reps, device)
-    t_std = timed(lambda: pi05_prefix_pass(model, images, img_masks, tokens, masks), reps, device)
-    noise = model.sample_noise((1, cfg.chunk_size, cfg.max_action_dim), tokens.device)
-    t_sample = timed(lambda: model.sample_actions(images, img_masks, tokens, masks, noise=noise, history=history),
-                     reps, device)
+    t_cached = timed(lambda: model.encode_prefix_cached(inputs, prepared), reps, device)
+    t_std = timed(lambda: pi05_prefix_pass(model, inputs), reps, device)
+    noise = model.sample_noise((1, cfg.chunk_size, cfg.max_action_dim), inputs.tokens.device)
+    t_sample = timed(lambda: model.sample_actions(inputs, noise=noise), reps, device)
     return {"T_vision": t_vision, "T_frame": t_frame, "T_pass": t_pass, "T_joint": t_prefix - t_vision,
             "T_joint_cached": t_cached - t_vision, "T_joint_pi05": t_std - t_vision, "T_action": t_sample - t_prefix}
 
 
-def pi05_prefix_pass(model, images, img_masks, tokens, masks):
+def pi05_prefix_pass(model, inputs):
     """pi05's prefix/KV pass over P_std alone (modeling_pi05.py sample_actions), on the temporal model's weights."""
     from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
 
-    embs, pads, att = model.embed_prefix(images, img_masks, tokens, masks)
+    embs, pads, att = model.embed_prefix(inputs.images, inputs.image_masks, inputs.tokens, inputs.token_masks)
     model.paligemma_with_expert.paligemma.model.language_model.config._attn_implementation = "eager"  # noqa: SLF001
     return model.paligemma_with_expert.forward(
         attention_mask=prepare_attention_masks_4d(make_att_2d_masks(pads, att)),

@@ -6,7 +6,7 @@ Subclasses LeRobot's PI05Policy; the model itself is ``temporal_model.TemporalFl
 import contextvars
 import logging
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -25,7 +25,7 @@ from .flow.policy_plane import ImageTransform, transform_image
 from .inference.history_cache import HistoryCache
 from .inference.history_wire import as_time_axis, history_feature_names
 from .temporal import masked_flow_loss
-from .temporal_model import History, HistoryKV, TemporalFlowPytorch
+from .temporal_model import History, HistoryKV, ModelInputs, TemporalFlowPytorch
 
 logger = logging.getLogger(__name__)
 
@@ -238,14 +238,17 @@ class TemporalFlowPolicy(PI05Policy):
         feats = self.model.embed_history_frame(flat)
         return History(feats.unflatten(0, (bsize, n_hist)), is_pad.to(device))  # (B*H, N, D) -> (B, H, N, D)
 
-    def _model_inputs(self, batch: dict[str, Tensor]):
+    def model_inputs(self, batch: dict[str, Tensor]) -> ModelInputs:
+        """A preprocessed batch as the model reads it: pi05's prefix inputs of the current frame (as
+        PI05Policy.forward prepares them) and, when the batch brings its history camera's past frames, their
+        features (``history``; None for a single frame, whose history the cache supplies at a replan)."""
         current, history_frames = self._split_history_camera(batch)
-        images, img_masks = self._preprocess_images(current)
-        tokens, masks = batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
+        images, image_masks = self._preprocess_images(current)
         history = None
         if history_frames is not None:
             history = self._encode_history(*history_frames)
-        return images, img_masks, tokens, masks, history
+        return ModelInputs(images, image_masks, batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK],
+                           history)
 
     # Training ------------------------------------------------------------------------------------------------
     def losses(self, batch: dict[str, Tensor], noise: Tensor | None = None, time: Tensor | None = None, *,
@@ -269,8 +272,8 @@ class TemporalFlowPolicy(PI05Policy):
             raise ValueError("flow_loss=True scores the decoded flow: it needs decode_flow=True (or None)")
         if flow_loss:
             self._check_flow_labels(batch)
-        images, img_masks, tokens, masks, history = self._model_inputs(batch)
-        if self.config.uses_history and history is None:
+        inputs = self.model_inputs(batch)
+        if self.config.uses_history and inputs.history is None:
             raise ValueError(
                 f"training needs {self.history_camera} at offsets {self.config.image_observation_delta_indices}: "
                 "build the dataset through lerobot's make_dataset (or delta_timestamps from the config)"
@@ -290,8 +293,7 @@ class TemporalFlowPolicy(PI05Policy):
                 actions.shape[0], actions.shape[1], self.config.rtc_training_max_delay, actions.device
             )
         action_losses, flow_preds = self.model.forward(
-            images, img_masks, tokens, masks, actions, noise, time, history, prefix_mask=prefix_mask,
-            decode_flow=decode_flow,
+            inputs, actions, noise, time, prefix_mask=prefix_mask, decode_flow=decode_flow
         )
         action_losses = action_losses[:, :, : self.config.output_features[ACTION].shape[0]]
         loss_mask = prefix_mask
@@ -311,7 +313,7 @@ class TemporalFlowPolicy(PI05Policy):
         flow = {}
         if flow_loss:
             for rho in self.config.query_offsets:
-                target, mask = self._flow_target(batch, rho, history)
+                target, mask = self._flow_target(batch, rho, inputs.history)
                 loss_rho, n_valid = masked_flow_loss(flow_preds[rho], target, mask, self.config.flow_huber_delta)
                 flow[rho] = FlowLoss(loss=loss_rho, valid_patches=n_valid, patches=mask.numel())
         return TrainingLosses(
@@ -321,7 +323,7 @@ class TemporalFlowPolicy(PI05Policy):
             action_per_dim=per_dim,
             flow=flow,
             predicted_flow=flow_preds,
-            history=history,
+            history=inputs.history,
         )
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
@@ -435,16 +437,18 @@ class TemporalFlowPolicy(PI05Policy):
     @torch.no_grad()
     def attention_layout(self, batch: dict[str, Tensor]) -> tuple[list[str], Tensor]:
         """(group name of every prefix+suffix position, (B, T, T) bool may-attend matrix) that forward uses."""
-        images, img_masks, tokens, masks, history = self._model_inputs(batch)
-        if self.config.uses_history and history is None:
+        inputs = self.model_inputs(batch)
+        if self.config.uses_history and inputs.history is None:
             # A single-frame (inference) batch: the layout depends on token counts and padding only, so stand-in
             # features suffice. Reading the cache here would advance its replan schedule and evict entries.
-            n_patch = self.model._num_image_tokens(images[0])
+            image, tokens = inputs.images[0], inputs.tokens
+            n_patch = self.model._num_image_tokens(image)
             width = self.model.paligemma_with_expert.paligemma.config.text_config.hidden_size
             n_hist = len(self.config.history_frame_offsets)
-            history = History(images[0].new_zeros(tokens.shape[0], n_hist, n_patch, width),
-                              torch.zeros(tokens.shape[0], n_hist, dtype=torch.bool, device=tokens.device))
-        _, prefix_pad, prefix_groups = self.model.embed_temporal_prefix(images, img_masks, tokens, masks, history)
+            inputs = replace(inputs, history=History(
+                image.new_zeros(tokens.shape[0], n_hist, n_patch, width),
+                torch.zeros(tokens.shape[0], n_hist, dtype=torch.bool, device=tokens.device)))
+        _, prefix_pad, prefix_groups = self.model.embed_temporal_prefix(inputs)
         groups, _, allowed = self.model.sequence_layout(prefix_pad, prefix_groups, self.config.chunk_size)
         return self.model.sequence.names(groups), allowed
 
@@ -517,15 +521,14 @@ class TemporalFlowPolicy(PI05Policy):
         return self._predict_chunk(batch, **kwargs)
 
     def _predict_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
-        images, img_masks, tokens, masks, history = self._model_inputs(batch)
+        inputs = self.model_inputs(batch)
         history_kv = None
-        if self.config.uses_history and history is None:
+        if self.config.uses_history and inputs.history is None:
             history, history_kv = self._history_from_cache()
+            inputs = replace(inputs, history=history)
         if noise is None:
-            noise = self._observation_seeded_noise(images[0])
-        actions = self.model.sample_actions(
-            images, img_masks, tokens, masks, noise=noise, history=history, history_kv=history_kv, **kwargs
-        )
+            noise = self._observation_seeded_noise(inputs.images[0])
+        actions = self.model.sample_actions(inputs, noise=noise, history_kv=history_kv, **kwargs)
         actions = actions[:, :, : self.config.output_features[ACTION].shape[0]]
         if not torch.isfinite(actions).all():
             raise FloatingPointError(

@@ -44,6 +44,23 @@ class History:
 
 
 @dataclass(frozen=True)
+class ModelInputs:
+    """What every TemporalFlowPytorch pass reads of one batch (``TemporalFlowPolicy.model_inputs`` builds it).
+
+    The first four are pi05's prefix inputs, exactly as PI05Policy.forward / predict_action_chunk prepare them
+    (``_preprocess_images`` and the tokenizer step's keys) and pass them to ``PI05Pytorch.embed_prefix``; one object
+    instead of pi05's four positional tensors, so that the history travels with them and no caller can swap them.
+    """
+
+    images: list[Tensor]  # per camera (B, C, 224, 224) in [-1, 1]; (B, T, C, 224, 224) with MEM (history_mode=mem)
+    image_masks: list[Tensor]  # per camera (B,) bool, False for a camera pi05 pads; (B, T) with MEM
+    tokens: Tensor  # (B, L) language token ids, L = tokenizer_max_length (pi05's tokenizer pads to it)
+    token_masks: Tensor  # (B, L) bool, False on padding
+    history: History | None = None  # the history frames' features; None without a history pathway, or at a replan
+    # that reads the history cache (the policy fills it in) or the background pass's K/V (``history_kv``)
+
+
+@dataclass(frozen=True)
 class HistoryKV:
     """One history frame's keys and values at every VLM layer, computed in its role by the background pass.
 
@@ -114,13 +131,20 @@ class TemporalFlowPytorch(PI05Pytorch):
         with torch.no_grad():
             return self.paligemma_with_expert.embed_image(frame)
 
-    def embed_temporal_prefix(self, images, img_masks, tokens, masks, history: History | None):
+    def embed_std_prefix(self, inputs: ModelInputs) -> tuple[Tensor, Tensor]:
+        """P_std(V0, L, s): pi05's ``embed_prefix`` of the current frame and the prompt, untouched (its own
+        positional signature stays pi05's). Returns embs (B, P_std, D) and pad_masks (B, P_std) bool."""
+        embs, pad_masks, _ = self.embed_prefix(inputs.images, inputs.image_masks, inputs.tokens, inputs.token_masks)
+        return embs, pad_masks
+
+    def embed_temporal_prefix(self, inputs: ModelInputs):
         """P^0 = [P_std(V0, L, s); V15; V8; q8; q15] (eq. prefix).
 
         Returns embs (B, P, D), pad_masks (B, P) bool, and the prefix's TokenLayout (host).
         """
-        embs, pad_masks, _ = self.embed_prefix(images, img_masks, tokens, masks)  # pi05's P_std, untouched
-        layout = self.prefix_layout(images, embs.shape[1])
+        embs, pad_masks = self.embed_std_prefix(inputs)
+        layout = self.prefix_layout(inputs.images, embs.shape[1])
+        history = inputs.history
         if self.temporal is not None:
             if history is None:
                 raise ValueError(f"history_mode={self.config.history_mode!r} needs history-frame features")
@@ -242,9 +266,12 @@ class TemporalFlowPytorch(PI05Pytorch):
         )
 
     # Training ------------------------------------------------------------------------------------------------
-    def forward(self, images, img_masks, tokens, masks, actions, noise, time, history: History | None = None,
-                prefix_mask: Tensor | None = None, decode_flow: bool | None = None):
+    def forward(self, inputs: ModelInputs, actions, noise, time, prefix_mask: Tensor | None = None,
+                decode_flow: bool | None = None):
         """Returns (action losses (B, chunk, A) as pi05, {rho: predicted flow (B, N, 2)}).
+
+        PI05Pytorch.forward with its four prefix tensors in ``inputs`` (and the history beside them); pi05's one
+        caller of the positional form, PI05Policy.forward, is overridden by TemporalFlowPolicy.forward.
 
         prefix_mask (B, chunk): training-time RTC's clean action prefix, exactly as PI05Pytorch.forward.
         decode_flow: run the flow decoders; None: only when the objective has a flow term (config.trains_flow)."""
@@ -252,9 +279,7 @@ class TemporalFlowPytorch(PI05Pytorch):
             actions, noise, time, convention=FlowConvention.NOISE_AT_ONE, prefix_mask=prefix_mask
         )
 
-        prefix_embs, prefix_pad_masks, prefix_groups = self.embed_temporal_prefix(
-            images, img_masks, tokens, masks, history
-        )
+        prefix_embs, prefix_pad_masks, prefix_groups = self.embed_temporal_prefix(inputs)
         suffix_embs, _, _, adarms_cond = self.embed_suffix(x_t, time)
         if self._backbone_dtype() == torch.bfloat16:
             suffix_embs, prefix_embs = suffix_embs.to(torch.bfloat16), prefix_embs.to(torch.bfloat16)
@@ -327,13 +352,11 @@ class TemporalFlowPytorch(PI05Pytorch):
         )
         return out.last_hidden_state, out.past_key_values
 
-    def encode_prefix(self, images, img_masks, tokens, masks, history: History | None = None):
+    def encode_prefix(self, inputs: ModelInputs):
         """The full prefix/KV pass (see openpi `sample_actions`): (prefix_out, past_key_values, pad_masks, groups).
 
         This is ``history_cache=naive`` and every replan with padded history (an episode start)."""
-        prefix_embs, prefix_pad_masks, prefix_groups = self.embed_temporal_prefix(
-            images, img_masks, tokens, masks, history
-        )
+        prefix_embs, prefix_pad_masks, prefix_groups = self.embed_temporal_prefix(inputs)
         n_std = prefix_groups.std_len  # P_std first, then the appended block
         position_ids = self.position_ids(prefix_pad_masks[:, :n_std], range(len(prefix_groups) - n_std))
         prefix_out, past_key_values = self._prefix_pass("prefix", prefix_embs, prefix_pad_masks, prefix_pad_masks,
@@ -369,8 +392,10 @@ class TemporalFlowPytorch(PI05Pytorch):
         _, past_key_values = self._prefix_pass(f"frame {rho}", tokens, pads, pads, position_ids)
         return HistoryKV(rho, tuple(tuple(layer) for layer in past_key_values))
 
-    def encode_prefix_cached(self, images, img_masks, tokens, masks, history_kv: list[HistoryKV]):
+    def encode_prefix_cached(self, inputs: ModelInputs, history_kv: list[HistoryKV]):
         """The replan's prefix pass over P_std and the queries only, attending to the history frames' cached K/V.
+
+        The history is ``history_kv``'s: ``inputs.history`` is not read (its frames' K/V are what the cache holds).
 
         The KV cache's columns come out as [V_15; V_8 (cached); P_std; q8; q15]; the returned pad masks and groups
         follow that order, which the denoising steps' masks (by group) and positions (P_std's real tokens) respect.
@@ -382,8 +407,8 @@ class TemporalFlowPytorch(PI05Pytorch):
                 f"{self.config.history_frame_offsets}"
             )
         history_kv = sorted(history_kv, key=lambda kv: self.temporal.frames[kv.rho].slot)  # prefix order
-        std_embs, std_pads, _ = self.embed_prefix(images, img_masks, tokens, masks)
-        self.std_layout(images, std_embs.shape[1])  # checks pi05's prefix is the planned one
+        std_embs, std_pads = self.embed_std_prefix(inputs)
+        self.std_layout(inputs.images, std_embs.shape[1])  # checks pi05's prefix is the planned one
         bsize = std_embs.shape[0]
         temporal = self.temporal_layout()
         n_hist_tokens = len(history_kv) * self.history_tokens_per_frame
@@ -411,12 +436,14 @@ class TemporalFlowPytorch(PI05Pytorch):
         return prefix_out, past_key_values, col_pads, col_groups
 
     @torch.no_grad()
-    def sample_actions(self, images, img_masks, tokens, masks, noise=None, num_steps=None, history=None,
+    def sample_actions(self, inputs: ModelInputs, noise=None, num_steps=None,
                        history_kv: list[HistoryKV] | None = None, **kwargs):
         """PI05Pytorch.sample_actions (RTC guided and trained included) over the temporal prefix.
 
-        history: features of the history frames (the full prefix pass); history_kv instead: their background-pass
-        K/V (``encode_prefix_cached``)."""
+        The history is ``inputs.history``'s features (the full prefix pass), or with ``history_kv`` the frames'
+        background-pass K/V instead (``encode_prefix_cached``). pi05's own caller of the positional form,
+        PI05Policy.predict_action_chunk, is overridden by TemporalFlowPolicy.predict_action_chunk."""
+        tokens = inputs.tokens
         if num_steps is None:
             num_steps = self.config.num_inference_steps
         if noise is None:
@@ -425,13 +452,9 @@ class TemporalFlowPytorch(PI05Pytorch):
         else:
             noise = noise.to(device=tokens.device, dtype=torch.float32)
         if history_kv is not None:
-            _, past_key_values, prefix_pad_masks, prefix_groups = self.encode_prefix_cached(
-                images, img_masks, tokens, masks, history_kv
-            )
+            _, past_key_values, prefix_pad_masks, prefix_groups = self.encode_prefix_cached(inputs, history_kv)
         else:
-            _, past_key_values, prefix_pad_masks, prefix_groups = self.encode_prefix(
-                images, img_masks, tokens, masks, history
-            )
+            _, past_key_values, prefix_pad_masks, prefix_groups = self.encode_prefix(inputs)
         past_key_values, prefix_pad_masks, prefix_groups = self.action_readable_cache(
             past_key_values, prefix_pad_masks, prefix_groups
         )

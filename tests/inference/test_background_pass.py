@@ -4,10 +4,12 @@ on the prompt; actions keep pi0.5's positions."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 import torch
 
-from lerobot_temporalflow.temporal_model import History
+from lerobot_temporalflow.temporal_model import History, ModelInputs
 from tests.inference.test_policy_history import configured, raw_obs, seeded_noise
 from tests.numerics import assert_equal_up_to_summation_order
 from tests.policy.tiny import make_policy_and_processors
@@ -24,10 +26,10 @@ def bundles(tiny_dataset):
         policy.close()
 
 
-def model_inputs(policy, pre, batch=3, step=5, task="push the square"):
+def model_inputs(policy, pre, history: History | None = None, batch=3, step=5, task="push the square") -> ModelInputs:
+    """A single-frame observation's inputs (as at a replan), with ``history`` in place of the cache's."""
     obs = raw_obs(step, batch) | {"task": [task] * batch}
-    images, img_masks, tokens, masks, _ = policy._model_inputs(pre(obs))
-    return images, img_masks, tokens, masks
+    return replace(policy.model_inputs(pre(obs)), history=history)
 
 
 def history_features(policy, batch=3, seed=1):
@@ -105,10 +107,9 @@ def test_bf16_history_kv_equal_the_full_pass_bit_for_bit(bf16_bundle):
     policy, pre, _ = bf16_bundle
     model = policy.model
     assert model._backbone_dtype() == torch.bfloat16
-    images, img_masks, tokens, masks = model_inputs(policy, pre)
     history = history_features(policy)
     with torch.no_grad():
-        _, full_kv, _, groups = model.encode_prefix(images, img_masks, tokens, masks, history)
+        _, full_kv, _, groups = model.encode_prefix(model_inputs(policy, pre, history))
         prepared = prepare_every_frame(model, policy.config, history)
     n_std = groups.std_len
     n = model.history_tokens_per_frame
@@ -133,13 +134,12 @@ def test_bf16_background_pass_rollout_equals_the_full_pass_to_bf16_summation_ord
 def test_queries_final_states_and_history_kv_equal_the_full_pass(bundles, mode):
     policy, pre, _ = bundles[mode]
     model = policy.model
-    images, img_masks, tokens, masks = model_inputs(policy, pre)
     history = history_features(policy)
     with torch.no_grad():
-        full_out, full_kv, _, full_groups = model.encode_prefix(images, img_masks, tokens, masks, history)
+        full_out, full_kv, _, full_groups = model.encode_prefix(model_inputs(policy, pre, history))
         prepared = prepare_every_frame(model, policy.config, history)
         cached_out, cached_kv, cached_pads, cached_groups = model.encode_prefix_cached(
-            images, img_masks, tokens, masks, prepared
+            model_inputs(policy, pre), prepared
         )
     n_std = full_groups.std_len
     n_hist = history.features.shape[1] * model.history_tokens_per_frame
@@ -167,9 +167,9 @@ def test_history_positions_and_kv_do_not_depend_on_the_prompt(bundles):
     history = history_features(policy)
     kvs, positions = [], []
     for task in ("push", "push the square"):  # both fit the budget with any 6-dim state (64 tokens)
-        images, img_masks, tokens, masks = model_inputs(policy, pre, task=task)
+        inputs = model_inputs(policy, pre, history, task=task)
         with torch.no_grad():
-            _, kv, pads, groups = model.encode_prefix(images, img_masks, tokens, masks, history)
+            _, kv, pads, groups = model.encode_prefix(inputs)
         n_std = groups.std_len
         n_temporal = len(groups) - n_std
         pos = model.position_ids(pads[:, :n_std], range(n_temporal), suffix_len=4)
@@ -180,7 +180,7 @@ def test_history_positions_and_kv_do_not_depend_on_the_prompt(bundles):
         hist = slice(n_std, n_std + n_temporal - 2)  # the two frames' tokens (the last two are the queries)
         kvs.append([(k[:, :, hist], v[:, :, hist]) for k, v, _ in kv])
         assert positions[-1][0, 0] == model.std_prefix_len == n_std
-    assert int(masks[0].sum()) > 10  # the second prompt really is longer
+    assert int(inputs.token_masks[0].sum()) > 10  # the second prompt really is longer
     assert torch.equal(positions[0], positions[1])
     for (k0, v0), (k1, v1) in zip(*kvs, strict=True):
         assert (k0 - k1).abs().max() <= TOL and (v0 - v1).abs().max() <= TOL
@@ -188,19 +188,19 @@ def test_history_positions_and_kv_do_not_depend_on_the_prompt(bundles):
 
 def test_prefix_not_padded_to_tokenizer_max_length_is_a_clear_error(bundles):
     policy, pre, _ = bundles["queries"]
-    images, img_masks, tokens, masks = model_inputs(policy, pre)
+    inputs = model_inputs(policy, pre, history_features(policy))
+    short = replace(inputs, tokens=inputs.tokens[:, :40], token_masks=inputs.token_masks[:, :40])  # (B, 64) -> (B, 40)
     with pytest.raises(ValueError, match=r"tokenizer_max_length=64.*padding='max_length'"):
-        policy.model.encode_prefix(images, img_masks, tokens[:, :40], masks[:, :40], history_features(policy))
+        policy.model.encode_prefix(short)
 
 
 def test_cached_history_must_cover_every_frame(bundles):
     policy, pre, _ = bundles["queries"]
     model = policy.model
-    images, img_masks, tokens, masks = model_inputs(policy, pre)
     history = history_features(policy)
     one = [model.prepare_history_frame(history.features[:, 0], 15)]
     with pytest.raises(ValueError, match=r"cached history for offsets \[15\], expected one per history frame \(15, 8\)"):
-        model.encode_prefix_cached(images, img_masks, tokens, masks, one)
+        model.encode_prefix_cached(model_inputs(policy, pre), one)
     with pytest.raises(ValueError, match=r"no history frame at offset 3: .* t-\(15, 8\)"):
         model.prepare_history_frame(history.features[:, 0], 3)
     assert isinstance(history, History)
@@ -212,17 +212,17 @@ def test_denoising_over_the_action_readable_columns_equals_the_whole_cache(bundl
     the same actions as denoising over the whole cache; multi_frame keeps every column."""
     policy, pre, _ = bundles[mode]
     model = policy.model
-    images, img_masks, tokens, masks = model_inputs(policy, pre)
     history = history_features(policy)
+    inputs = model_inputs(policy, pre, history)
     shape = (3, policy.config.chunk_size, policy.config.max_action_dim)
     noise = torch.randn(shape, generator=torch.Generator().manual_seed(3))
-    _, kv, pads, groups = model.encode_prefix(images, img_masks, tokens, masks, history)
+    _, kv, pads, groups = model.encode_prefix(inputs)
     pruned_kv, pruned_pads, pruned_groups = model.action_readable_cache(kv, pads, groups)
     n_hist = history.features.shape[1] * model.history_tokens_per_frame
     expected_len = len(groups) - (n_hist if mode == "queries" else 0)
     assert len(pruned_groups) == expected_len == pruned_kv.get_seq_length() == pruned_pads.shape[1]
     with torch.no_grad():
-        pruned = model.sample_actions(images, img_masks, tokens, masks, noise=noise.clone(), history=history)
+        pruned = model.sample_actions(inputs, noise=noise.clone())
         monkeypatch.setattr(type(model), "action_readable_cache", lambda self, kv, pads, groups: (kv, pads, groups))
-        whole = model.sample_actions(images, img_masks, tokens, masks, noise=noise.clone(), history=history)
+        whole = model.sample_actions(inputs, noise=noise.clone())
     assert_equal_up_to_summation_order(pruned, whole, what="pruned vs whole cache")

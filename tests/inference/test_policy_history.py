@@ -70,9 +70,9 @@ def test_replan_history_equals_what_the_dataset_yields(tiny_dataset, tiny_policy
     train = training_batch(tiny_dataset, cfg, indices=list(range(start, end)))  # HEAD: (T, 3, C, H, W)
     seen = []
 
-    def capture(images, img_masks, tokens, masks, noise=None, history=None, **kw):
-        seen.append(history)
-        return torch.zeros(tokens.shape[0], policy.config.chunk_size, policy.config.max_action_dim)
+    def capture(inputs, noise=None, **kw):
+        seen.append(inputs.history)
+        return torch.zeros(inputs.tokens.shape[0], policy.config.chunk_size, policy.config.max_action_dim)
 
     # naive: the features reach sample_actions at every replan (async hands full-history replans the frames'
     # background-pass K/V instead, whose equality to this path is tests/inference/test_background_pass.py)

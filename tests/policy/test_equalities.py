@@ -64,8 +64,7 @@ def denoising_velocity(policy, batch, x_t, time):
     the full prefix/KV pass, the action-readable columns, denoise_step."""
     policy.eval()
     model = policy.model
-    images, img_masks, tokens, masks, history = policy._model_inputs(batch)
-    _, kv, pads, groups = model.encode_prefix(images, img_masks, tokens, masks, history)
+    _, kv, pads, groups = model.encode_prefix(policy.model_inputs(batch))
     kv, pads, groups = model.action_readable_cache(kv, pads, groups)
     return model.denoise_step(pads, kv, x_t, time, prefix_groups=groups)
 
@@ -126,10 +125,11 @@ KERNEL_MODES = [(m, k) for m in MODES for k in KERNELS if k != "flex" or m == "q
 def test_training_velocity_is_the_denoising_step_velocity(built, mode, kernel, camera, monkeypatch):
     policy, batch = built(mode, kernel, camera)
     # the batch really mixes what it claims to: three prompt lengths, a masked camera, padded and valid history
-    images, img_masks, tokens, masks, history = policy._model_inputs(batch)
+    inputs = policy.model_inputs(batch)
+    masks, image_masks, history = inputs.token_masks, inputs.image_masks, inputs.history
     assert len(set(masks.sum(-1).tolist())) == len(TASKS) and int(masks.sum(-1).max()) < PROMPT_BUDGET
-    assert len(img_masks) == 2 and bool(img_masks[0].all())
-    assert bool(img_masks[1].all()) if camera == "all" else not bool(img_masks[1].any())
+    assert len(image_masks) == 2 and bool(image_masks[0].all())
+    assert bool(image_masks[1].all()) if camera == "all" else not bool(image_masks[1].any())
     if policy.config.uses_history:
         assert bool(history.is_pad.all(-1).any()) and bool((~history.is_pad).all(-1).any())
     actions = policy.prepare_action(batch)
@@ -208,8 +208,7 @@ def test_knowledge_insulation_changes_gradients_not_values(tiny_dataset, kernel)
             policy.train()
             with drawn(model, noise, time):
                 loss, info = policy.forward(batch)
-            images, img_masks, tokens, masks, history = policy._model_inputs(batch)
-            action_losses, flow = model.forward(images, img_masks, tokens, masks, actions, noise, time, history)
+            action_losses, flow = model.forward(policy.model_inputs(batch), actions, noise, time)
             grads = torch.autograd.grad(action_losses.mean(), vlm + expert, allow_unused=True)
             grads = [torch.zeros_like(p) if g is None else g for p, g in zip(vlm + expert, grads, strict=True)]
             chunk = policy.predict_action_chunk(batch, noise=noise)
@@ -430,10 +429,10 @@ def cached_replan(policy, batch, x_t, time):
     policy.eval()
     model = policy.model
     with torch.no_grad():
-        images, img_masks, tokens, masks, history = policy._model_inputs(batch)
-        frames = [model.prepare_history_frame(history.features[:, slot], rho)
+        inputs = policy.model_inputs(batch)
+        frames = [model.prepare_history_frame(inputs.history.features[:, slot], rho)
                   for slot, rho in enumerate(policy.config.history_frame_offsets)]
-        prefix_out, kv, pads, groups = model.encode_prefix_cached(images, img_masks, tokens, masks, frames)
+        prefix_out, kv, pads, groups = model.encode_prefix_cached(inputs, frames)
         kv, pads, groups = model.action_readable_cache(kv, pads, groups)
         velocity = model.denoise_step(pads, kv, x_t, time, prefix_groups=groups)
     return frames, prefix_out, kv, velocity
@@ -514,9 +513,9 @@ def test_queries_read_the_discretised_state(tiny_dataset, queries_bundle):
     states = []
     with torch.no_grad():
         for batch in (pre(raw), pre(other)):
-            images, img_masks, tokens, masks, history = policy._model_inputs(batch)
-            prefix_out, _, _, groups = policy.model.encode_prefix(images, img_masks, tokens, masks, history)
-            states.append((tokens, prefix_out, groups))
+            inputs = policy.model_inputs(batch)
+            prefix_out, _, _, groups = policy.model.encode_prefix(inputs)
+            states.append((inputs.tokens, prefix_out, groups))
     (tokens0, out0, groups), (tokens1, out1, _) = states
     assert not torch.equal(tokens0, tokens1)  # the state is in the prompt
     for group in (TokenGroup.QUERY(1), TokenGroup.QUERY(0)):  # q8, q15

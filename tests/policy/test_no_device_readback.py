@@ -13,17 +13,17 @@ def test_training_pass_and_denoising_step_read_nothing_back(tiny_dataset, mode):
     policy, pre, _ = make_policy_and_processors(tiny_dataset.meta, history_mode=mode)
     model = policy.model
     batch = pre(training_batch(tiny_dataset, policy.config))
-    images, img_masks, tokens, masks, history = policy._model_inputs(batch)
+    inputs = policy.model_inputs(batch)
     actions = policy.prepare_action(batch)
     noise, time = torch.randn_like(actions), torch.full((actions.shape[0],), 0.5)
 
     def training_pass():
-        losses, flow = model.forward(images, img_masks, tokens, masks, actions, noise, time, history)
+        losses, flow = model.forward(inputs, actions, noise, time)
         (losses.mean() + sum(f.mean() for f in flow.values())).backward()
         return losses
 
     with torch.no_grad():
-        _, kv, pads, groups = model.encode_prefix(images, img_masks, tokens, masks, history)
+        _, kv, pads, groups = model.encode_prefix(inputs)
         kv, pads, groups = model.action_readable_cache(kv, pads, groups)
     first = training_pass(), model.denoise_step(pads, kv, noise, time, prefix_groups=groups)  # layouts made once
     with no_read_back():

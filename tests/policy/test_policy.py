@@ -8,6 +8,7 @@ import torch
 
 from lerobot_temporalflow import TemporalFlowPolicy
 from lerobot_temporalflow.temporal import TokenGroup
+from lerobot_temporalflow.temporal_model import ModelInputs
 from tests.numerics import assert_equal_up_to_summation_order
 from tests.policy.tiny import HEAD, make_dataset, make_policy_and_processors, make_tiny_pi05_policy, training_batch
 
@@ -97,7 +98,7 @@ def test_a_training_batch_without_labels_is_refused_saying_where_they_come_from(
     policy, pre, _ = make_policy_and_processors(ds.meta)  # the policy no longer looks for labels itself
     plain = LeRobotDataset(ds.repo_id, root=ds.root, delta_timestamps=resolve_delta_timestamps(policy.config, ds.meta))
     batch = pre(torch.utils.data.default_collate([plain[i] for i in (2, 18)]))
-    monkeypatch.setattr(policy, "_model_inputs", lambda batch: pytest.fail("the model ran"))
+    monkeypatch.setattr(policy, "model_inputs", lambda batch: pytest.fail("the model ran"))
     with pytest.raises(ValueError, match=r"the flow term \(flow_loss_weight=1.0\) scores the queries \[8, 15\] "
                                          r"against flow labels, but the batch has no \['observation.temporal_flow.8', "
                                          r"'observation.temporal_flow.8_mask', .*this batch's dataset was not made "
@@ -150,8 +151,7 @@ def test_p_std_hidden_states_are_bit_identical_whatever_the_history(policy_bundl
     policy.eval()
     outs = []
     for b in (batch, _perturb_history(batch)):
-        images, img_masks, tokens, masks, history = policy._model_inputs(b)
-        prefix_out, _, _, groups = policy.model.encode_prefix(images, img_masks, tokens, masks, history)
+        prefix_out, _, _, groups = policy.model.encode_prefix(policy.model_inputs(b))
         outs.append((prefix_out, groups.ids("cpu")))
     p_std = outs[0][1] <= TokenGroup.LANGUAGE
     n_img = int((outs[0][1] == TokenGroup.IMAGE).sum())
@@ -202,7 +202,8 @@ def test_warm_start_from_pi05_checkpoint_matches_pi05_actions(tiny_dataset, tmp_
     images, img_masks = source._preprocess_images(batch)
     tokens, masks = batch["observation.language.tokens"], batch["observation.language.attention_mask"]
     expected = source.model.sample_actions(images, img_masks, tokens, masks, noise=noise)  # pi05's own code
-    ours = policy.model.sample_actions(images, img_masks, tokens, masks, noise=noise)
+    # the same four tensors, as pi05 prepared them, in ModelInputs: no history (history_mode=none)
+    ours = policy.model.sample_actions(ModelInputs(images, img_masks, tokens, masks), noise=noise)
     assert_equal_up_to_summation_order(ours, expected, what="actions vs pi05's sample_actions")
 
     with caplog.at_level(logging.INFO, logger="lerobot_temporalflow.modeling_temporalflow"):

@@ -7,6 +7,8 @@ the full prefix pass, and a remote request carrying the three history frames giv
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -103,15 +105,17 @@ def test_the_cached_replan_equals_the_full_prefix_pass(labelled, bundle):
     policy, pre = bundle
     model = policy.model
     batch = pre(batch_of(labelled, policy.config, indices=(15, 33)))  # every history frame real
-    images, img_masks, tokens, masks, history = policy._model_inputs(batch)
+    inputs = policy.model_inputs(batch)
+    history = inputs.history
     assert not history.is_pad.any() and history.features.shape[1] == 3
     kv = [model.prepare_history_frame(history.features[:, slot], rho)
           for slot, rho in enumerate(policy.config.history_frame_offsets)]
     noise = torch.randn(2, policy.config.chunk_size, policy.config.max_action_dim,
                         generator=torch.Generator().manual_seed(3))
     with torch.no_grad():
-        full = model.sample_actions(images, img_masks, tokens, masks, noise=noise.clone(), history=history)
-        cached = model.sample_actions(images, img_masks, tokens, masks, noise=noise.clone(), history_kv=kv)
+        full = model.sample_actions(inputs, noise=noise.clone())
+        # the cached replan reads the frames' K/V alone, as the policy's async replan (no features)
+        cached = model.sample_actions(replace(inputs, history=None), noise=noise.clone(), history_kv=kv)
     assert_equal_up_to_summation_order(cached, full, what="actions, cached replan vs full pass")
 
 
