@@ -888,7 +888,7 @@ def picture(root: Path, out_png: Path, rows=("pi05", "queries_l1"), seed: int = 
                 chunks[row] = policy._predict_chunk(batch, noise=noise)[0, :, 0].numpy()
                 if row == hist_row:
                     _, flows, history = evaluate_batch(policy, batch, noise, time)
-                    _, valid = policy._flow_target(batch, 8, history)  # (1, 256) label mask
+                    _, valid = policy.flow_target(batch, 8, history)  # (1, 256) label mask
                     truth = batch[ACTION][0, :, 0].numpy()
         raw = ds_h[i][cam]  # (3, C, H, W): t-15, t-8, t
         axes[r, 0].imshow(plane(raw[0]))

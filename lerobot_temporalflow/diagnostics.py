@@ -281,7 +281,7 @@ def diagnose(checkpoint, dataset_root, *, out_dir=None, max_frames: int = 128, b
             if c != "correct" or not epe:
                 continue
             for rho in epe:
-                target, mask = policy._flow_target(batch, rho, history)
+                target, mask = policy.flow_target(batch, rho, history)
                 pred = preds[rho].float()
                 e_model, n = flow_epe(pred, target, mask)
                 e_zero, _ = flow_epe(torch.zeros_like(target), target, mask)

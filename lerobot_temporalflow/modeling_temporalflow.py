@@ -313,7 +313,7 @@ class TemporalFlowPolicy(PI05Policy):
         flow = {}
         if flow_loss:
             for rho in self.config.query_offsets:
-                target, mask = self._flow_target(batch, rho, inputs.history)
+                target, mask = self.flow_target(batch, rho, inputs.history)
                 loss_rho, n_valid = masked_flow_loss(flow_preds[rho], target, mask, self.config.flow_huber_delta)
                 flow[rho] = FlowLoss(loss=loss_rho, valid_patches=n_valid, patches=mask.numel())
         return TrainingLosses(
@@ -423,8 +423,10 @@ class TemporalFlowPolicy(PI05Policy):
             "(--policy.flow_loss_weight=0)."
         )
 
-    def _flow_target(self, batch, rho: int, history: History) -> tuple[Tensor, Tensor]:
-        """Label (B, 256, 2) and mask (B, 256) for interval rho; a padded source frame masks everything."""
+    def flow_target(self, batch, rho: int, history: History) -> tuple[Tensor, Tensor]:
+        """What L_flow^rho scores the decoded flow against (eq. temploss): the batch's label (B, 256, 2) and mask
+        (B, 256) for interval rho, on the history's device; a padded source frame (history.is_pad) masks
+        everything. ``losses`` reads it; so do the diagnostics, with the History that ``losses`` returns."""
         self._check_flow_labels(batch, (rho,))
         target, mask = batch[flow_key(rho)], batch[flow_mask_key(rho)]
         device = history.features.device
