@@ -885,7 +885,7 @@ def picture(root: Path, out_png: Path, rows=("pi05", "queries_l1"), seed: int = 
         for row, (policy, pre, ds, _, _) in models.items():
             batch = pre(torch.utils.data.default_collate([ds[i]]))
             with torch.no_grad():
-                chunks[row] = policy._predict_chunk(batch, noise=noise)[0, :, 0].numpy()
+                chunks[row] = policy.predict_action_chunk(batch, noise=noise)[0, :, 0].numpy()
                 if row == hist_row:
                     _, flows, history = evaluate_batch(policy, batch, noise, time)
                     _, valid = policy.flow_target(batch, 8, history)  # (1, 256) label mask

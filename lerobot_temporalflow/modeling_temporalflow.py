@@ -508,10 +508,12 @@ class TemporalFlowPolicy(PI05Policy):
         return self._action_queue.popleft()
 
     @torch.no_grad()
-    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """A chunk for this observation, callable any number of times (as pi05's). A batch that brings its own
-        history (a time axis on the history camera, or a remote request's history features) leaves the cache
-        alone; a single frame is recorded in the history cache first, as one control tick."""
+    def predict_action_chunk(self, batch: dict[str, Tensor], *, noise: Tensor | None = None, **kwargs) -> Tensor:
+        """A chunk (B, chunk_size, action dim) for this observation, callable any number of times, with
+        PI05Policy.predict_action_chunk's signature (noise (B, chunk_size, max_action_dim): the denoising start;
+        None: ``inference_noise_seed``'s, else fresh). A batch that brings its own history (a time axis on the
+        history camera, or a remote request's history features) leaves the cache alone; a single frame is recorded
+        in the history cache first, as one control tick."""
         self.eval()
         if self.history_camera is not None:  # the edge where remote requests arrive (lerobot-policy-server)
             batch = as_time_axis(batch, self.history_camera, self.config.history_frame_offsets)
@@ -520,9 +522,11 @@ class TemporalFlowPolicy(PI05Policy):
                 batch = self._stack_inference_memory(batch)
         elif not self._batch_brings_history(batch):
             self._observe(batch)
-        return self._predict_chunk(batch, **kwargs)
+        return self._predict_chunk(batch, noise=noise, **kwargs)
 
     def _predict_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
+        """The chunk of a batch already at the model's edge (select_action and predict_action_chunk have recorded
+        the tick): a single frame's history is read from the cache, which counts as the replan."""
         inputs = self.model_inputs(batch)
         history_kv = None
         if self.config.uses_history and inputs.history is None:

@@ -147,7 +147,7 @@ def test_policy_block_sparse_and_flex_match_dense_and_are_used(tiny_dataset, mod
         grads = {n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None}
         policy.eval()
         noise = torch.randn(4, policy.config.chunk_size, policy.config.max_action_dim, generator=torch.Generator().manual_seed(1))
-        actions = policy._predict_chunk(batch, noise=noise)
+        actions = policy.predict_action_chunk(batch, noise=noise)
         monkeypatch.undo()
         runs[kernel] = (loss.detach(), info, grads, actions, calls)
     steps = policy.config.num_inference_steps  # denoising steps

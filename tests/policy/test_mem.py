@@ -93,11 +93,11 @@ def test_mem_forward_trains_with_pi05s_loss_only(mem_bundle):
 def test_memory_frames_reach_the_actions_and_padded_frames_do_not(mem_bundle):
     policy, _, _, batch = mem_bundle
     noise = torch.randn(4, 16, 32)
-    base = policy._predict_chunk(batch, noise=noise)
+    base = policy.predict_action_chunk(batch, noise=noise)
     past = dict(batch)
     past[HEAD] = batch[HEAD].clone()
     past[HEAD][:, :-1] = torch.rand_like(past[HEAD][:, :-1])  # only the past frames change
-    changed = policy._predict_chunk(past, noise=noise)
+    changed = policy.predict_action_chunk(past, noise=noise)
     valid = ~batch[f"{HEAD}_is_pad"][:, :-1].all(-1)  # rows with at least one real past frame
     assert valid.any() and (~valid).any()
     assert ((changed - base).abs().amax(dim=(1, 2)) > 1e-6)[valid].all()
@@ -120,7 +120,7 @@ def test_mem_with_one_frame_is_pi05_bitwise(tiny_dataset):
     l0, _ = none.forward(b0)
     assert torch.equal(l1, l0)
     noise = torch.randn(4, 16, 32)
-    assert torch.equal(one._predict_chunk(b1, noise=noise), none._predict_chunk(b0, noise=noise))
+    assert torch.equal(one.predict_action_chunk(b1, noise=noise), none.predict_action_chunk(b0, noise=noise))
 
 
 def test_mem_training_without_memory_frames_is_an_error(mem_bundle):
@@ -183,8 +183,8 @@ def test_mem_checkpoint_round_trip_is_strict_and_exact(mem_bundle, tmp_path):
     step = next(s for s in pre2.steps if type(s).__name__ == "SelectCurrentFrameStep")
     assert step.keep_images
     noise = torch.randn(4, 16, 32)
-    torch.testing.assert_close(loaded._predict_chunk(batch, noise=noise), policy._predict_chunk(batch, noise=noise),
-                               rtol=0, atol=0)
+    torch.testing.assert_close(loaded.predict_action_chunk(batch, noise=noise),
+                               policy.predict_action_chunk(batch, noise=noise), rtol=0, atol=0)
 
 
 # The real console scripts ---------------------------------------------------------------------------------------

@@ -165,8 +165,8 @@ def test_p_std_hidden_states_are_bit_identical_whatever_the_history(policy_bundl
 def test_history_reaches_actions_only_in_history_modes(policy_bundle):
     policy, _, _, batch = policy_bundle
     noise = torch.randn(4, policy.config.chunk_size, policy.config.max_action_dim)
-    a = policy._predict_chunk(batch, noise=noise)
-    b = policy._predict_chunk(_perturb_history(batch), noise=noise)
+    a = policy.predict_action_chunk(batch, noise=noise)
+    b = policy.predict_action_chunk(_perturb_history(batch), noise=noise)
     assert a.shape == (4, 16, 6) and not torch.equal(a, b)
 
 
@@ -176,7 +176,7 @@ def test_decoders_have_no_shared_parameters_and_do_not_run_at_inference(policy_b
     assert not {id(p) for p in d8.parameters()} & {id(p) for p in d15.parameters()}
     calls = []
     hook = d8.register_forward_hook(lambda *a: calls.append(1))
-    policy._predict_chunk(batch)
+    policy.predict_action_chunk(batch)
     hook.remove()
     assert calls == []
 
@@ -244,8 +244,8 @@ def test_save_and_load_round_trip_is_exact(policy_bundle, raw_batch, tmp_path):
     b1, b2 = pre(raw_batch), pre2(raw_batch)
     assert torch.equal(b1["observation.language.tokens"], b2["observation.language.tokens"])
     noise = torch.randn(4, 16, 32)
-    torch.testing.assert_close(post(loaded._predict_chunk(b2, noise=noise)), post2(policy._predict_chunk(b1, noise=noise)),
-                               rtol=0, atol=0)
+    torch.testing.assert_close(post(loaded.predict_action_chunk(b2, noise=noise)),
+                               post2(policy.predict_action_chunk(b1, noise=noise)), rtol=0, atol=0)
 
 
 def test_loading_a_mismatched_checkpoint_is_an_error(policy_bundle, tmp_path):
