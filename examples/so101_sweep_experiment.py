@@ -491,7 +491,7 @@ def measure(checkpoint: Path, heldout: Path, train: Path | None = None, draws: i
                 noises[d].append(noise[:, :, :a_dim].numpy())
                 times[d].append(t.numpy())
                 if d == 0:  # one sampled chunk per frame, from draw 0's noise
-                    pred = policy._predict_chunk(batch, noise=noise)[:, :, :a_dim]  # (B, chunk, A), normalized
+                    pred = policy.predict_action_chunk(batch, noise=noise)[:, :, :a_dim]  # (B, chunk, A), normalized
             target = batch[ACTION][:, :, :a_dim]
             valid = (~batch["action_is_pad"]).float()[..., None].expand_as(target)  # (B, chunk) -> (B, chunk, A)
             err += (((pred - target) ** 2 * valid).flatten(1).sum(1) / valid.flatten(1).sum(1)).tolist()
