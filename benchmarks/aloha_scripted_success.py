@@ -23,7 +23,7 @@ import json
 import time
 
 from lerobot_temporalflow.sim.aloha import DURATION, TASKS, dry_run
-from lerobot_temporalflow.experiments.cli_runs import wilson_interval
+from lerobot_temporalflow.experiments.statistics import wilson_interval
 
 
 def main() -> None:

@@ -36,11 +36,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import re
 import shutil
-import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -54,7 +52,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 
-from lerobot_temporalflow.experiments.cli_runs import VENV_BIN, run_logged, tiny_train_argv, wilson_interval  # noqa: E402
+from lerobot_temporalflow.experiments.cli_runs import VENV_BIN, run_logged, tiny_train_argv  # noqa: E402
+from lerobot_temporalflow.experiments.statistics import (  # noqa: E402
+    across_seeds, format_interval, per_episode_interval, t_interval, wilson_interval)
 from lerobot_temporalflow.experiments.so101_runs import history_flags  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -84,7 +84,6 @@ def weights_dir(row: str) -> str:
     return "pretrained_model_ema" if row in EMA_ROWS else "pretrained_model"
 
 TRAIN_LOG_TIME = "%Y%m%d-%H%M%S"  # train.<start>.log: one log per lerobot-train attempt (training_seconds reads it)
-T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
 
 
 # ------------------------------------------------------------------------------------------------ stages
@@ -549,18 +548,10 @@ def bound_excess(heldout: dict) -> tuple[float, float] | None:
     return primary_per_episode(diff, per)
 
 
-def t_interval(values) -> tuple[float, float]:
-    """Mean and the half-width of its 95 % t interval (two values at least)."""
-    v = np.asarray(values, float)
-    return float(v.mean()), float(T95.get(len(v) - 1, 1.96) * v.std(ddof=1) / math.sqrt(len(v)))
-
-
 def primary_per_episode(per_frame_values, per_frame: dict) -> tuple[float, float]:
     """A per-frame quantity averaged over each held-out episode's primary frames, then over the episodes, with a
     95 % t interval across them (frames of one episode are not independent)."""
-    flags, episodes = primary_frames(per_frame), np.asarray(per_frame["episode"])
-    values = np.asarray(per_frame_values)
-    return t_interval([values[flags & (episodes == e)].mean() for e in np.unique(episodes[flags])])
+    return per_episode_interval(per_frame_values, per_frame["episode"], primary_frames(per_frame))
 
 
 # Row pairs the table compares frame by frame: the flow term's effect (lambda against 0, the same initialisation per
@@ -591,8 +582,7 @@ def paired_difference(results_a: list[dict], results_b: list[dict]) -> dict | No
         per_seed[ra["seed"]] = primary_per_episode(diff, pa)
     if not per_seed:
         return None
-    means = [m for m, _ in per_seed.values()]
-    return {"per_seed": per_seed, "across_seeds": t_interval(means) if len(means) > 1 else None}  # 1 seed: no spread
+    return {"per_seed": per_seed, "across_seeds": across_seeds(per_seed)}  # 1 seed: None (no spread)
 
 
 def comparison_table(done: list[dict]) -> str:
@@ -610,17 +600,12 @@ def comparison_table(done: list[dict]) -> str:
 
 # ------------------------------------------------------------------------------------------------ table
 def interval(values) -> str:
-    v = np.asarray(values, float)
-    if len(v) < 2:
-        return f"{v.mean():.4f}" if len(v) else "–"
-    return "{:.4f} ± {:.4f}".format(*t_interval(v))
+    return format_interval(values)
 
 
 def pct(values) -> str:
     v = 100 * np.asarray(values, float)
-    if len(v) < 2:
-        return f"{v.mean():+.1f} %" if len(v) else "–"
-    return "{:+.1f} ± {:.1f} %".format(*t_interval(v))
+    return format_interval(v, digits=1, signed=True) + (" %" if len(v) else "")
 
 
 def primary_split(heldout: dict) -> dict:

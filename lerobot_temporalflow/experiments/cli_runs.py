@@ -5,7 +5,6 @@ the reports print."""
 from __future__ import annotations
 
 import json
-import math
 import os
 import re
 import subprocess
@@ -54,17 +53,6 @@ def subprocess_env() -> dict:
     for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         env.setdefault(v, "1")  # shared 2-core box: threaded BLAS on tiny matmuls is slower under contention
     return env
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """95 % Wilson score interval of a binomial proportion (sane at 0 and n, unlike the normal approximation)."""
-    if n == 0:
-        return 0.0, 1.0
-    p = successes / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def run_logged(cmd: list[str], log: Path, timeout: float | None = None, env: dict | None = None) -> float:

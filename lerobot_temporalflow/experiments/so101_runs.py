@@ -22,8 +22,8 @@ from lerobot_temporalflow.experiments.cli_runs import (
     run_logged,
     subprocess_env,
     tiny_train_argv,
-    wilson_interval,
 )
+from lerobot_temporalflow.experiments.statistics import wilson_interval
 from lerobot_temporalflow.sim.so101_env import ENV_TYPE
 from lerobot_temporalflow.temporal.history_modes import history_mode as _history_mode
 from lerobot_temporalflow.video_backend import announce_video_backend, choose_video_backend

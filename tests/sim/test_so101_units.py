@@ -7,7 +7,8 @@ import pytest
 from lerobot_temporalflow.constants import FLOW_GRID, PATCH_SIZE
 from lerobot_temporalflow.data.embodiment import Embodiment, EmbodimentError
 from lerobot_temporalflow.sim.so101 import REPO
-from lerobot_temporalflow.experiments.cli_runs import parse_train_losses, wilson_interval
+from lerobot_temporalflow.experiments.cli_runs import parse_train_losses
+from lerobot_temporalflow.experiments.statistics import wilson_interval
 from lerobot_temporalflow.viz.flow_field import draw_flow_field
 
 REAL_YAML = REPO / "configs" / "embodiments" / "so101_follower_real.yaml"
