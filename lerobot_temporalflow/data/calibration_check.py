@@ -278,8 +278,7 @@ def write_refined_yaml(emb, T: np.ndarray, K: np.ndarray | None, score_before: f
     """<stem>_refined.yaml in `out_dir` (default: next to the embodiment file, or the working directory for a shipped
     one): the same content with the fitted camera. Written elsewhere, its relative robot paths are made absolute (as
     Embodiment.resolve_path reads them)."""
-    import yaml
-
+    from lerobot_temporalflow.data.embodiment import dump_embodiment
     from lerobot_temporalflow.shipped_configs import is_shipped, shipped_configs_dir
 
     raw = dict(emb.raw)
@@ -310,10 +309,10 @@ def write_refined_yaml(emb, T: np.ndarray, K: np.ndarray | None, score_before: f
     if out.resolve() == emb.path.resolve():
         raise ValueError(f"refusing to write over {emb.path}")
     folder.mkdir(parents=True, exist_ok=True)
-    head = (f"# Written by lerobot-temporalflow-check --refine from {emb.path.name}: the camera fitted to the "
-            f"recorded frames\n# (alignment score {score_before:.3f} -> {score_after:.3f}). Look at the picture "
-            f"before labelling with it.\n")
-    out.write_text(head + yaml.safe_dump(raw, sort_keys=False, default_flow_style=None))
+    head = (f"Written by lerobot-temporalflow-check --refine from {emb.path.name}: the camera fitted to the "
+            f"recorded frames\n(alignment score {score_before:.3f} -> {score_after:.3f}). Look at the picture "
+            f"before labelling with it.")
+    out.write_text(dump_embodiment(raw, header=head))  # the generated files' one writer and number format
     return out
 
 

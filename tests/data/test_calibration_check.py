@@ -152,7 +152,10 @@ def test_refining_a_shipped_embodiment_never_writes_into_the_package(tmp_path, m
     assert written == tmp_path / "so101_front_refined.yaml"
     assert sorted(p.name for p in emb.path.parent.iterdir()) == shipped
     refined = Embodiment.load(written)  # its robot still resolves from the working directory
-    assert refined.robot.num_links == emb.robot.num_links and np.allclose(refined.T_cam_from_base, T)
+    assert refined.robot.num_links == emb.robot.num_links and np.allclose(refined.T_cam_from_base, T, atol=1e-11)
+    text = written.read_text()  # the generated files' one format (data.embodiment.dump_embodiment)
+    assert text.startswith("# Written by lerobot-temporalflow-check --refine from so101_front.yaml: the camera")
+    assert "\n  T_cam_from_base:\n    - [" in text and "(alignment score 0.500 -> 0.600)" in text
     # a checkout's configs/ is a symlink to lerobot_temporalflow/configs/: either spelling is the shipped folder
     for out_dir in {emb.path.parent, emb.path.resolve().parent, REPO / "configs" / "embodiments",
                     REPO / "lerobot_temporalflow" / "configs" / "embodiments"}:
