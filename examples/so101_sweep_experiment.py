@@ -12,13 +12,13 @@ is the tiny preset trained from scratch with `lerobot-train` on the same demonst
 
 and measured on 24 held-out episodes (the same noise/time draws per frame for every model):
 - the flow-matching action loss (4 draws per frame) on the primary frames (ambiguous, after the pre-roll: every
-  twin has its full history), next to the exact single-frame bound at the same draws (so101_sweep.flow_matching_bound),
+  twin has its full history), next to the exact single-frame bound at the same draws (so101_sweep_analysis.flow_matching_bound),
   paired frame by frame; the other scored frames and the pre-roll apart;
 - the squared error of one sampled chunk, next to the perfect single-frame sampler's, measured by running it;
 - `lerobot-temporalflow-diagnose`: removed / swapped / other-episode history;
 - `lerobot-eval --env.type=so101_sweep` success with its Wilson interval, and at each replan whether the chunk went
-  the right way (so101_sweep.replan_directions); the single-frame ceiling by the Bayes single-frame sampler acting
-  through LeRobot's eval loop (so101_sweep.single_frame_oracle_success).
+  the right way (so101_sweep_analysis.replan_directions); the single-frame ceiling by the Bayes single-frame sampler acting
+  through LeRobot's eval loop (so101_sweep_analysis.single_frame_oracle_success).
 
 With --distractor (issue 32's third regime) a spinner in the head camera turns with the robot's pan in the training
 episodes and in the held-out ones ("correlated"), and the held-out episodes are recorded a second time with the same
@@ -330,10 +330,10 @@ def earlier_checkpoints_table(results: Path | None) -> list[str]:
 
 
 def refresh_replans(root: Path, a) -> None:
-    """so101_sweep.replan_directions again over the rollout logs the finished row-seeds, their budget curves and the
+    """so101_sweep_analysis.replan_directions again over the rollout logs the finished row-seeds, their budget curves and the
     oracle wrote (after a change to how a replan is read: the rollouts themselves are not re-run); rewrites their
     results in place."""
-    from lerobot_temporalflow.sim.so101_sweep import replan_directions
+    from lerobot_temporalflow.experiments.so101_sweep_analysis import replan_directions
 
     for done in sorted((root / "runs").glob("*/seed*/done.json")):
         result = json.loads(done.read_text())
@@ -355,15 +355,15 @@ def refresh_replans(root: Path, a) -> None:
     for path in (root / "data" / ORACLE_RESULT, Path(a.results) / ORACLE_RESULT if a.results else None):
         if path is not None and path.is_file() and oracle_log.is_file():
             found = json.loads(path.read_text())
-            # the oracle replans as the rows do (so101_sweep.single_frame_oracle_success's n_action_steps)
+            # the oracle replans as the rows do (so101_sweep_analysis.single_frame_oracle_success's n_action_steps)
             found["replans"] = replan_directions(oracle_log, found.get("n_action_steps", 16), keep_records=False)
             path.write_text(json.dumps(found, indent=1))
 
 
 def replan_summary(rollout_log: Path, ckpt: Path, n_action_steps: int | None = None) -> dict:
-    """so101_sweep.replan_directions of an eval's rollouts at the checkpoint's replan interval, or the eval's own
+    """so101_sweep_analysis.replan_directions of an eval's rollouts at the checkpoint's replan interval, or the eval's own
     ``n_action_steps`` where it overrode it (its summary: the rollout log keeps the per-replan records)."""
-    from lerobot_temporalflow.sim.so101_sweep import replan_directions
+    from lerobot_temporalflow.experiments.so101_sweep_analysis import replan_directions
 
     if not rollout_log.is_file():
         return {}
@@ -372,9 +372,9 @@ def replan_summary(rollout_log: Path, ckpt: Path, n_action_steps: int | None = N
 
 
 def oracle_stage(root: Path, a) -> dict:
-    """The closed-loop ceiling of a single-frame policy (so101_sweep.single_frame_oracle_success: LeRobot's eval loop
+    """The closed-loop ceiling of a single-frame policy (so101_sweep_analysis.single_frame_oracle_success: LeRobot's eval loop
     on the same env, episode length and seeds as the rows), once per experiment; kept next to the results."""
-    from lerobot_temporalflow.sim.so101_sweep import single_frame_oracle_success
+    from lerobot_temporalflow.experiments.so101_sweep_analysis import single_frame_oracle_success
 
     out = root / "data" / "single_frame_oracle.json"
     kept = Path(a.results) / ORACLE_RESULT if a.results else None
@@ -459,14 +459,14 @@ def measure(checkpoint: Path, heldout: Path, train: Path | None = None, draws: i
     """Held-out flow-matching loss (``draws`` noise/time draws per frame, the same for every model) and sampled chunk
     error of a checkpoint on every held-out frame, next to the single-frame bounds in the same normalized units:
     the loss of the Bayes-optimal single-frame velocity at the same draws, and the error of that velocity's own
-    Euler sampler from the same noise (so101_sweep.flow_matching_bound / sampler_error). The bounds are taken over
+    Euler sampler from the same noise (so101_sweep_analysis.flow_matching_bound / sampler_error). The bounds are taken over
     the scored frames (after the pre-roll: full history for every member of a twin group). Splits: ``primary``
     (ambiguous and scored), ``other`` (scored, not ambiguous), ``pre_roll`` (padded history; no bound)."""
     import torch
     from lerobot.utils.constants import ACTION
 
     from lerobot_temporalflow.diagnostics import evaluate_batch, load, matched_noise_time
-    from lerobot_temporalflow.sim import so101_sweep
+    from lerobot_temporalflow.experiments import so101_sweep_analysis
 
     policy, pre, ds, _, _ = load(checkpoint, heldout)
     cfg = policy.config
@@ -500,15 +500,15 @@ def measure(checkpoint: Path, heldout: Path, train: Path | None = None, draws: i
     targets, valids = np.concatenate(targets), np.concatenate(valids)
     noises, times = [np.concatenate(n) for n in noises], [np.concatenate(t) for t in times]
     # The bounds, in the units of the policy's loss (its normalized actions, as the batch carries them)
-    recording = so101_sweep.load_frames(heldout, cfg.chunk_size)  # read once: the groups and the proof
+    recording = so101_sweep_analysis.load_frames(heldout, cfg.chunk_size)  # read once: the groups and the proof
     if not np.array_equal(recording["scored"], scored) or not np.array_equal(recording["episode"], episodes):
         raise ValueError(f"{heldout}: the recording read back differs from the policy's dataset view")
-    groups = so101_sweep.twin_groups(recording["keys"], scored)
-    fm_bound = np.mean([so101_sweep.flow_matching_bound(targets, noises[d], times[d], valids, groups)
+    groups = so101_sweep_analysis.twin_groups(recording["keys"], scored)
+    fm_bound = np.mean([so101_sweep_analysis.flow_matching_bound(targets, noises[d], times[d], valids, groups)
                         for d in range(draws)], axis=0)
-    sampler = so101_sweep.sampler_error(targets, noises[0], valids, groups, cfg.num_inference_steps)
-    mse_bound = so101_sweep.within_group_error(targets, valids, groups)
-    proof = so101_sweep.single_frame_bound(heldout, train, chunk_size=cfg.chunk_size, frames=recording) \
+    sampler = so101_sweep_analysis.sampler_error(targets, noises[0], valids, groups, cfg.num_inference_steps)
+    mse_bound = so101_sweep_analysis.within_group_error(targets, valids, groups)
+    proof = so101_sweep_analysis.single_frame_bound(heldout, train, chunk_size=cfg.chunk_size, frames=recording) \
         if train else None
     loss = fm.mean(0)
 
@@ -802,9 +802,10 @@ def distractor_table(done: list[dict]) -> list[str]:
 
 
 def precision_table(done: list[dict], oracle: dict | None) -> list[str]:
-    """How precisely the eval rollouts' chunks are executed, apart from their direction (so101_sweep.replan_directions
+    """How precisely the eval rollouts' chunks are executed, apart from their direction (so101_sweep_analysis.replan_directions
     read over every replan): one line per row, averaged over its seeds, and the single-frame oracle's."""
-    from lerobot_temporalflow.sim.so101_sweep import END_TOLERANCE, demo_roughness
+    from lerobot_temporalflow.experiments.so101_sweep_analysis import demo_roughness
+    from lerobot_temporalflow.sim.so101_sweep import END_TOLERANCE
 
     rows = [(row, [r["eval"]["replans"] for r in done if r["row"] == row
                    and "roughness_rad" in r["eval"].get("replans", {})]) for row in ROWS]
@@ -904,8 +905,8 @@ def picture(root: Path, out_png: Path, rows=("pi05", "queries_l1"), seed: int = 
 
 # ------------------------------------------------------------------------------------------------ main
 def prepare_data(root: Path, a) -> None:
-    from lerobot_temporalflow.sim.so101_sweep import (check_recording, label_sweep_dataset, record_sweep_dataset,
-                                                      single_frame_bound)
+    from lerobot_temporalflow.experiments.so101_sweep_analysis import single_frame_bound
+    from lerobot_temporalflow.sim.so101_sweep import check_recording, label_sweep_dataset, record_sweep_dataset
 
     for name, n, seed, distractor in recordings(a):
         ds = root / "data" / name

@@ -119,12 +119,15 @@ def test_the_package_has_no_import_cycles():
 
 
 def test_only_the_experiments_import_the_experiment_runners():
-    """The runners sit in one subpackage that says what they are; the policy, the labelling and the simulator
-    adapters never import it (the examples and benchmarks do)."""
+    """The runners and the analyses of what they measure sit in one subpackage that says what they are; the policy,
+    the labelling and the simulator adapters never import it (the examples and benchmarks do). The sweep's env and
+    recorder (sim/so101_sweep) are what experiments/so101_sweep_analysis reads, never the other way round."""
     modules = package_modules()
     runners = {m for m in modules if m.startswith(f"{PACKAGE}.experiments")}
-    assert f"{PACKAGE}.experiments.so101_runs" in runners and f"{PACKAGE}.experiments.cli_runs" in runners
+    expected = ("so101_runs", "cli_runs", "so101_sweep_analysis")
+    assert {f"{PACKAGE}.experiments.{m}" for m in expected} <= runners
     edges = import_edges(modules)
+    assert f"{PACKAGE}.sim.so101_sweep" in edges[f"{PACKAGE}.experiments.so101_sweep_analysis"]  # the one direction
     importers = sorted(m for m, targets in edges.items() if targets & runners and m not in runners)
     assert not importers, f"modules outside experiments/ import the runners: {importers}"
 
