@@ -124,7 +124,7 @@ def test_only_the_experiments_import_the_experiment_runners():
     recorder (sim/so101_sweep) are what experiments/so101_sweep_analysis reads, never the other way round."""
     modules = package_modules()
     runners = {m for m in modules if m.startswith(f"{PACKAGE}.experiments")}
-    expected = ("so101_runs", "cli_runs", "so101_sweep_analysis")
+    expected = ("so101_runs", "cli_runs", "so101_sweep_analysis", "so101_sweep_runner")
     assert {f"{PACKAGE}.experiments.{m}" for m in expected} <= runners
     edges = import_edges(modules)
     assert f"{PACKAGE}.sim.so101_sweep" in edges[f"{PACKAGE}.experiments.so101_sweep_analysis"]  # the one direction
