@@ -38,7 +38,6 @@ ROWS = {
 # reference's schedule) and measured with the averaged weights (pretrained_model_ema/); their live weights are the
 # row without the suffix, bit for bit (the average changes no training step).
 EMA_ROWS = ("pi05_ema", "queries_l1_ema")
-SINGLE_FRAME_ROWS = ("pi05", "pi05_ema")
 
 
 # The distractor regime (--distractor): a result's measures on the held-out episodes with the spinner's motion flipped
