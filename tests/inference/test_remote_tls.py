@@ -600,15 +600,22 @@ def test_faults_at_lerobots_defaults_follow_the_turnaround_rule(checkpoint, lab,
         delay.write_text("0")
         time.sleep(3.5)
         engine = engine_for(srv.endpoint, robot_tls(lab), **defaults)
-        frozen = {}
+        frozen, armed, infer = {}, {}, engine.client.infer
 
-        def freeze_once_in_flight(t):
-            if not frozen and t >= 20 and engine.runtime.pending is not None:
+        # The server is stopped as the first request after tick 20 leaves, whatever the box's speed: waiting for a tick
+        # that finds a request in flight may never come when a turnaround (~0.1 s) is shorter than a tick (0.2 s).
+        def infer_then_freeze(request, **kwargs):
+            if armed and not frozen:
                 os.kill(srv.proc.pid, signal.SIGSTOP)
-                frozen.update(at=t, time=time.monotonic(), playback=engine.runtime.queue.qsize() * TICK_S)
+                frozen.update(at=engine.tick_of(request.observation.observation_id), time=time.monotonic(),
+                              playback=request.playback_at_submission)
+            return infer(request, **kwargs)
 
+        engine.client.infer = infer_then_freeze
         try:
-            records, _ = run_episode(engine, frames, on_tick=freeze_once_in_flight, until_failed=True, max_s=60)
+            records, _ = run_episode(engine, frames, on_tick=lambda t: armed.update(tick=t) if t >= 20 else None,
+                                     until_failed=True, max_s=60)
+            assert frozen, f"no request left after tick 20 in 60 s: {engine.failure_traceback}"
             fault_after = time.monotonic() - frozen["time"]
             print(f"frozen with {frozen['playback']:.1f} s buffered: fault {fault_after:.2f} s later")
             assert engine.failed and "action starvation grace expired" in engine.failure_traceback, \
