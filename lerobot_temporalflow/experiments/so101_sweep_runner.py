@@ -140,6 +140,11 @@ def diagnose_summary(diag: dict) -> dict:
 ANTI_HELDOUT = "heldout_anti"
 
 
+def distractor_shape(a) -> str:
+    """The distractor's shape of an experiment (--distractor-shape; the spinner for callers that predate it)."""
+    return getattr(a, "distractor_shape", "spinner")
+
+
 def recordings(a) -> list[tuple[str, int, int, str | None]]:
     """(name under OUT/data, episodes, data seed, distractor) of every recording the experiment needs."""
     spin = "correlated" if a.distractor else None
@@ -160,7 +165,8 @@ def eval_stage(run: Path, ckpt: Path, a, out: Path | None = None, policy_overrid
         run_logged(["nice", "-n", str(a.nice), str(VENV_BIN / "lerobot-eval"), f"--policy.path={ckpt}",
                     "--policy.device=cpu", *(f"--policy.{k}={v}" for k, v in overrides.items()),
                     "--env.type=so101_sweep", f"--env.episode_length={a.eval_length}",
-                    *(["--env.distractor=correlated"] if getattr(a, "distractor", False) else []),
+                    *(["--env.distractor=correlated", f"--env.distractor_shape={distractor_shape(a)}"]
+                      if getattr(a, "distractor", False) else []),
                     f"--env.rollout_log={out / 'rollouts.jsonl'}",
                     f"--eval.n_episodes={a.eval_episodes}", "--eval.batch_size=1", "--eval.use_async_envs=false",
                     f"--seed={a.eval_seed}", f"--output_dir={out}"], out.parent / f"{out.name}.log")
@@ -327,6 +333,10 @@ def row_seed(root: Path, row: str, seed: int, a) -> dict:
     for path in (done, kept):
         if path is not None and path.is_file():
             result = json.loads(path.read_text())
+            if a.distractor and result.get("distractor_shape", "spinner") != distractor_shape(a):
+                raise SystemExit(f"{path}: measured with the {result.get('distractor_shape', 'spinner')} as the "
+                                 f"distractor, this run asks for the {distractor_shape(a)}: keep each shape's results "
+                                 "in its own --out and --results")
             if (result["steps"], result["batch_size"]) == (a.steps, a.batch_size):
                 if not a.distractor or ANTI in result:
                     return result
@@ -356,6 +366,7 @@ def row_seed(root: Path, row: str, seed: int, a) -> dict:
               "eval": ev, "seconds": times}
     if a.distractor:
         result["distractor"] = "correlated"  # training, held-out and eval episodes
+        result["distractor_shape"] = distractor_shape(a)
         result[ANTI] = {"heldout": anti_heldout, **diagnose_summary(anti_diag)}
     done.write_text(json.dumps(result, indent=1))
     if kept is not None:  # the table's numbers and the per-frame losses (the paired comparison with the bound)
@@ -378,12 +389,12 @@ def prepare_data(root: Path, a) -> None:
         ds = root / "data" / name
         if not (ds / "temporal_flow").is_dir():
             t = time.perf_counter()
-            print(record_sweep_dataset(ds, n, seed, overwrite=True, progress=not a.quiet, distractor=distractor),
-                  flush=True)
+            print(record_sweep_dataset(ds, n, seed, overwrite=True, progress=not a.quiet, distractor=distractor,
+                                       distractor_shape=distractor_shape(a)), flush=True)
             print(label_sweep_dataset(ds, num_workers=1, progress=not a.quiet), flush=True)
             print(f"{name}: recorded and labelled in {time.perf_counter() - t:.0f} s", flush=True)
         try:  # the episodes (and the spinner) asked for, not whatever an earlier run of other options left there
-            check_recording(ds, n, seed, distractor)
+            check_recording(ds, n, seed, distractor, distractor_shape(a))
         except (ValueError, FileNotFoundError) as err:
             raise SystemExit(f"--out {root}: {err}") from None
     proof = root / "data" / "single_frame_bound.json"
@@ -440,6 +451,9 @@ def main(argv=None, description: str | None = None):
                    help="issue 32's third regime: a spinner in the head camera turning with the pan in the training "
                         "and held-out episodes, and the held-out episodes again with it turning against the pan "
                         "(both measured; the table sets them side by side)")
+    p.add_argument("--distractor-shape", default="spinner", choices=["spinner", "stripes"],
+                   help="with --distractor: the spinner, or a band of stripes scrolling with the pan behind the arm "
+                        "across the whole view (sim.so101_sweep.DISTRACTOR_SHAPES)")
     p.add_argument("--record-only", action="store_true",
                    help="record and label the recordings (and the single-frame proof), and stop")
     p.add_argument("--jobs", type=int, default=1)
@@ -461,6 +475,8 @@ def main(argv=None, description: str | None = None):
     p.add_argument("--picture", type=Path, default=None,
                    help="draw one ambiguous moment with the seed-0 pi05 and queries_l1 models to this PNG and stop")
     a = p.parse_args(argv)
+    if a.distractor_shape != "spinner" and not a.distractor:
+        p.error(f"--distractor-shape {a.distractor_shape} is the distractor regime's: add --distractor")
     root = a.out.resolve()
     seeds = a.only_seeds if a.only_seeds is not None else range(a.seeds)
     if a.table:

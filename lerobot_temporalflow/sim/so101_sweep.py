@@ -105,6 +105,16 @@ SPINNER_RADIUS_M = 0.2
 SPINNER_HAND = (0.3, 0.9)  # the hand runs between these fractions of the radius; the red tip at its end
 SPINNER_OWN_PERIOD = 54  # frames of the independent spinner's sweep (the arm's is 2 * STROKE_FRAMES)
 SPINNER_RGBA = {"disk": (0.95, 0.95, 0.95, 1.0), "hand": (0.03, 0.03, 0.03, 1.0), "tip": (0.9, 0.1, 0.1, 1.0)}
+# The distractor's shape (--env.distractor_shape): "spinner" (above) or "stripes", a stronger mover for the case the
+# spinner is not taken: a band of vertical black and white stripes behind the arm across the whole width of the view,
+# scrolling sideways. Its offset is the spinner's angle read as a phase of the stripe period (stripe_offset_m), so
+# every property above holds as it is (uniform per state, twins equal, the sense readable over 8 frames: a shift
+# < 0.45 period), and correlated it scrolls the way the arm moves across the image.
+DISTRACTOR_SHAPES = ("spinner", "stripes")
+STRIPES_CENTER_M = (-0.62, 0.0, 0.2)  # world metres: the spinner's plane, facing the camera
+STRIPES_SIZE_M = (1.3, 0.42)  # (width, height) of the band: wider than the view (~1.15 m at its depth)
+STRIPES_PERIOD_M = 0.8  # one black and one white stripe
+STRIPES_RGBA = {"white": (0.95, 0.95, 0.95, 1.0), "black": (0.03, 0.03, 0.03, 1.0)}
 
 
 def check_distractor(distractor: str | None) -> str | None:
@@ -114,6 +124,20 @@ def check_distractor(distractor: str | None) -> str | None:
     if distractor not in DISTRACTORS:
         raise ValueError(f"distractor={distractor!r}: expected '' (none) or one of {', '.join(map(repr, DISTRACTORS))}")
     return distractor
+
+
+def stripe_offset_m(angle: float) -> float:
+    """The stripes' offset along the band (metres, 0 .. STRIPES_PERIOD_M) at the spinner's ``angle``: minus its
+    turn, so that correlated stripes scroll the way the arm moves across the image as it pans (the arm goes left in
+    the image as the pan grows; image_motion checks the sense)."""
+    return (-angle / (2 * np.pi)) % 1.0 * STRIPES_PERIOD_M
+
+
+def check_distractor_shape(shape: str) -> str:
+    """The distractor's shape, one of DISTRACTOR_SHAPES; anything else refused."""
+    if shape not in DISTRACTOR_SHAPES:
+        raise ValueError(f"distractor_shape={shape!r}: expected one of {', '.join(map(repr, DISTRACTOR_SHAPES))}")
+    return shape
 
 
 def spinner_steps(distractor: str | None, phase: int, pan: float, t: int = 0, own_phase: float = 0.0) -> int:
@@ -160,7 +184,8 @@ class SO101SweepEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": FPS}
 
     def __init__(self, observation_height: int = IMAGE_SIZE, observation_width: int = IMAGE_SIZE,
-                 render_mode: str = "rgb_array", rollout_log: str | None = None, distractor: str | None = None):
+                 render_mode: str = "rgb_array", rollout_log: str | None = None, distractor: str | None = None,
+                 distractor_shape: str = "spinner"):
         import mujoco
 
         from lerobot_temporalflow.sim.so101_env import render_twin_model
@@ -186,6 +211,7 @@ class SO101SweepEnv(gym.Env):
         self.posture = np.zeros(len(JOINT_NAMES) - 1)
         self.ends_reached = 0
         self.distractor = check_distractor(distractor)
+        self.distractor_shape = check_distractor_shape(distractor_shape)
         self.spinner_phase, self.spinner_own_phase, self.t = 0, 0.0, 0
         self._spinner_frame = self._camera_axes()
         # rollout_log: a JSON-lines file each finished episode is appended to (per step: the pan before the step, the
@@ -211,7 +237,7 @@ class SO101SweepEnv(gym.Env):
         if self.rollout_log is not None:
             self._trace = {"seed": None if seed is None else int(seed), "posture": self.posture.tolist(), "pan": [],
                            "target_pan": [], "next_end": [], "success": False, "distractor": self.distractor or "",
-                           "spinner_phase": self.spinner_phase}
+                           "distractor_shape": self.distractor_shape, "spinner_phase": self.spinner_phase}
         return self._observation(), {"is_success": False, "ends_reached": 0}
 
     def _flush_trace(self):
@@ -260,7 +286,8 @@ class SO101SweepEnv(gym.Env):
         self._renderer.update_scene(self.data, camera=CAMERA)
         self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False  # as so101_env's twin render
         if self.distractor is not None:
-            self._add_spinner(self._renderer.scene, self.spinner_angle())
+            draw = self._add_spinner if self.distractor_shape == "spinner" else self._add_stripes
+            draw(self._renderer.scene, self.spinner_angle())
         return self._renderer.render()
 
     # ---------------------------------------------------------------------------------------------- the spinner
@@ -285,6 +312,38 @@ class SO101SweepEnv(gym.Env):
         u = np.cos(angle) * right + np.sin(angle) * up
         r = np.linspace(SPINNER_HAND[0], SPINNER_HAND[1], n + 1)[:, None] * SPINNER_RADIUS_M
         return np.asarray(SPINNER_CENTER_M)[None] + r * u[None] + 0.008 * toward[None]
+
+    @staticmethod
+    def _stripe_spans(angle: float) -> list[tuple[float, float]]:
+        """The black stripes as (left, right) metres along the band (0 at its centre), clipped to the band: the
+        pattern repeats every STRIPES_PERIOD_M, shifted by angle / 2 pi of a period."""
+        width, period = STRIPES_SIZE_M[0], STRIPES_PERIOD_M
+        offset = stripe_offset_m(angle)
+        spans, left = [], -width / 2 + offset - period
+        while left < width / 2:
+            lo, hi = max(left, -width / 2), min(left + period / 2, width / 2)
+            if hi > lo:
+                spans.append((lo, hi))
+            left += period
+        return spans
+
+    def _add_stripes(self, scene, angle: float) -> None:
+        import mujoco
+
+        spans = self._stripe_spans(angle)
+        if scene.ngeom + 1 + len(spans) > scene.maxgeom:
+            raise RuntimeError("MuJoCo scene is full; cannot draw the stripes")
+        right, up, toward = self._spinner_frame
+        rot = np.stack([right, up, toward], axis=1).reshape(-1)  # a box's local x along the band, z to the camera
+        c = np.asarray(STRIPES_CENTER_M)
+        width, height = STRIPES_SIZE_M
+        boxes = [("white", (width / 2, height / 2, 0.002), c)]
+        boxes += [("black", ((hi - lo) / 2, height / 2, 0.002), c + (lo + hi) / 2 * right + 0.004 * toward)
+                  for lo, hi in spans]
+        for name, size, pos in boxes:
+            mujoco.mjv_initGeom(scene.geoms[scene.ngeom], mujoco.mjtGeom.mjGEOM_BOX, np.asarray(size, float),
+                                np.asarray(pos, float), rot, np.asarray(STRIPES_RGBA[name], np.float32))
+            scene.ngeom += 1
 
     def _add_spinner(self, scene, angle: float) -> None:
         import mujoco
@@ -334,10 +393,13 @@ class SO101SweepEnvConfig(SO101FrontCameraEnvConfig):
     # the spinner in the head camera (DISTRACTORS): "" none, "correlated" (as the distractor training data),
     # "anticorrelated" (the motion cue flipped), "independent"
     distractor: str = ""
+    # its shape (DISTRACTOR_SHAPES): "spinner" or "stripes"
+    distractor_shape: str = "spinner"
 
     def validate(self) -> None:
         super().validate()
         check_distractor(self.distractor)
+        check_distractor_shape(self.distractor_shape)
         if self.episode_length < TOTAL_STROKES * STROKE_FRAMES:
             raise ValueError(f"episode_length={self.episode_length}: the sweep needs {TOTAL_STROKES * STROKE_FRAMES} "
                              "steps at the demonstrations' speed")
@@ -348,6 +410,7 @@ class SO101SweepEnvConfig(SO101FrontCameraEnvConfig):
             kwargs["rollout_log"] = self.rollout_log
         if self.distractor:
             kwargs["distractor"] = self.distractor
+            kwargs["distractor_shape"] = self.distractor_shape
         return kwargs
 
 
@@ -387,48 +450,67 @@ def robot_points(env: SO101SweepEnv, q: np.ndarray, moving_only: bool = False) -
     return np.concatenate(out)
 
 
-def image_motion(seed: int = 0, distractor: str = "correlated", image_size: int = IMAGE_SIZE) -> dict:
-    """How far the robot and the spinner move in the head camera, frame to frame, along the demonstration of
+def distractor_displacement(env: SO101SweepEnv, before: float, after: float, n: int = 24) -> np.ndarray:
+    """(2, M, 2) pixels of M points that move with the distractor, at angle ``before`` and at ``after``: the spinner's
+    hand (SPINNER_HAND), or points along the stripe band's middle row carried by the offset's change (wrapped to
+    half a period: the pattern, not one stripe, is what moves)."""
+    if env.distractor_shape == "spinner":
+        return np.stack([project(env, env.spinner_points(before, n)), project(env, env.spinner_points(after, n))])
+    right = env._spinner_frame[0]
+    period = STRIPES_PERIOD_M
+    shift = (stripe_offset_m(after) - stripe_offset_m(before) + period / 2) % period - period / 2
+    x = np.linspace(-STRIPES_SIZE_M[0] / 2, STRIPES_SIZE_M[0] / 2, n + 1)[:, None]
+    c = np.asarray(STRIPES_CENTER_M)[None]
+    return np.stack([project(env, c + x * right[None]), project(env, c + (x + shift) * right[None])])
+
+
+def image_motion(seed: int = 0, distractor: str = "correlated", image_size: int = IMAGE_SIZE,
+                 distractor_shape: str = "spinner") -> dict:
+    """How far the robot and the distractor move in the head camera, frame to frame, along the demonstration of
     reset(seed), in pixels of the recording's size (per frame pair t -> t + 1, averaged over the episode):
 
     - ``robot_px_per_frame``: mean displacement over the vertices of the robot's moving links (its visual meshes but
       the base, which no joint moves; occluded vertices too); ``robot_all_px_per_frame`` with the base's;
       ``robot_p90_px_per_frame``: the moving links' 90th percentile (the gripper's end);
-    - ``spinner_px_per_frame``: mean displacement over points along the spinner's hand (SPINNER_HAND);
-    - ``ratio``: spinner / robot (moving links);
-    - ``spinner_sense``: per frame pair the sign of the hand's image rotation (counter-clockwise +) times the sign of
-      the pan's velocity: +1 throughout when correlated, -1 when anticorrelated (0 where the pan rests)."""
-    env = SO101SweepEnv(image_size, image_size, distractor=distractor)
+    - ``spinner_px_per_frame``: mean displacement over the distractor's points (distractor_displacement);
+    - ``ratio``: distractor / robot (moving links);
+    - ``spinner_sense``: per frame pair the sign of the distractor's angle change (counter-clockwise +) times the
+      sign of the pan's velocity: +1 throughout when correlated, -1 when anticorrelated (0 where the pan rests);
+    - ``image_sense``: per frame pair the sign of the distractor's mean horizontal image motion times the robot's
+      (moving links): for the stripes +1 throughout when correlated (they scroll the way the arm moves)."""
+    env = SO101SweepEnv(image_size, image_size, distractor=distractor, distractor_shape=distractor_shape)
     try:
         env.reset(seed=int(seed))
         joints = scripted_joints(env.posture)
-        robot, robot_all, p90, spin, sense = [], [], [], [], []
+        robot, robot_all, p90, spin, sense, image_sense = [], [], [], [], [], []
         prev = None
         for t in range(len(joints)):
             env.q, env.t = joints[t].copy(), t
-            angle = env.spinner_angle()
             now = (project(env, robot_points(env, joints[t], moving_only=True)),
-                   project(env, robot_points(env, joints[t])), project(env, env.spinner_points(angle)), angle)
+                   project(env, robot_points(env, joints[t])), env.spinner_angle())
             if prev is not None:
                 dr = np.linalg.norm(now[0] - prev[0], axis=1)
                 robot.append(dr.mean())
                 p90.append(np.percentile(dr, 90))
                 robot_all.append(np.linalg.norm(now[1] - prev[1], axis=1).mean())
-                spin.append(np.linalg.norm(now[2] - prev[2], axis=1).mean())
-                turn = np.angle(np.exp(1j * (now[3] - prev[3])))  # wrapped to (-pi, pi]
+                before, after = distractor_displacement(env, prev[2], now[2])
+                spin.append(np.linalg.norm(after - before, axis=1).mean())
+                turn = np.angle(np.exp(1j * (now[2] - prev[2])))  # wrapped to (-pi, pi]
                 sense.append(int(np.sign(turn) * np.sign(joints[t, 0] - joints[t - 1, 0])))
+                image_sense.append(int(np.sign((after - before)[:, 0].mean()) * np.sign((now[0] - prev[0])[:, 0].mean())))
             prev = now
     finally:
         env.close()
     return {"robot_px_per_frame": float(np.mean(robot)), "robot_all_px_per_frame": float(np.mean(robot_all)),
             "robot_p90_px_per_frame": float(np.mean(p90)), "spinner_px_per_frame": float(np.mean(spin)),
-            "ratio": float(np.mean(spin) / np.mean(robot)), "spinner_sense": sense, "image_size": image_size,
-            "distractor": distractor, "gain": SPINNER_GAIN}
+            "ratio": float(np.mean(spin) / np.mean(robot)), "spinner_sense": sense, "image_sense": image_sense,
+            "image_size": image_size, "distractor": distractor, "distractor_shape": distractor_shape,
+            "gain": SPINNER_GAIN}
 
 
-def distractor_picture(out_png, seed: int = 0, t: int = 30) -> Path:
-    """The head camera's frames t-15, t-8 and t of the demonstration of reset(seed), the spinner correlated (top)
-    and anticorrelated (bottom): the arm moves the same way in both, the spinner's hand turns opposite ways."""
+def distractor_picture(out_png, seed: int = 0, t: int = 30, distractor_shape: str = "spinner") -> Path:
+    """The head camera's frames t-15, t-8 and t of the demonstration of reset(seed), the distractor correlated (top)
+    and anticorrelated (bottom): the arm moves the same way in both, the spinner's hand (the stripes) opposite ways."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -436,7 +518,7 @@ def distractor_picture(out_png, seed: int = 0, t: int = 30) -> Path:
 
     fig, axes = plt.subplots(2, 3, figsize=(9, 6.4))
     for r, distractor in enumerate(("correlated", "anticorrelated")):
-        env = SO101SweepEnv(distractor=distractor)
+        env = SO101SweepEnv(distractor=distractor, distractor_shape=distractor_shape)
         try:
             env.reset(seed=int(seed))
             joints = scripted_joints(env.posture)
@@ -450,7 +532,7 @@ def distractor_picture(out_png, seed: int = 0, t: int = 30) -> Path:
                 axes[r, c].axis("off")
         finally:
             env.close()
-    fig.suptitle(f"SO-101 sweep with the spinner ({IMAGE_SIZE} px head camera, gain {SPINNER_GAIN} rad per rad of "
+    fig.suptitle(f"SO-101 sweep with the {distractor_shape} ({IMAGE_SIZE} px head camera, gain {SPINNER_GAIN} rad per rad of "
                  "pan)", fontsize=10)
     fig.tight_layout()
     out_png = Path(out_png)
@@ -520,12 +602,12 @@ def scripted_episode(env: SO101SweepEnv, seed: int) -> list[dict]:
 
 def record_sweep_dataset(root, num_episodes: int, seed: int = 0, *, image_size: int = IMAGE_SIZE,
                          overwrite: bool = False, progress: bool = True,
-                         distractor: str | None = None) -> SweepRecording:
+                         distractor: str | None = None, distractor_shape: str = "spinner") -> SweepRecording:
     """Record ``num_episodes`` scripted sweeps into a new LeRobotDataset v3 at ``root`` (written to a sibling temp
     dir and renamed: ``root`` is absent or complete). Episode i resets with the i-th draw of
     ``np.random.default_rng(seed)``; the embodiment for this image size and the simulator's robot masks (for
     lerobot-temporalflow-check) travel with the data. ``distractor``: the spinner's setting (DISTRACTORS; None for
-    none), kept in RECORDING_META; the joint trajectories, the labels' inputs and the robot masks of a seed are the
+    none) and ``distractor_shape`` (DISTRACTOR_SHAPES), kept in RECORDING_META; the joint trajectories, the labels' inputs and the robot masks of a seed are the
     same whatever it is."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm.auto import tqdm
@@ -537,6 +619,7 @@ def record_sweep_dataset(root, num_episodes: int, seed: int = 0, *, image_size: 
     from lerobot_temporalflow.video_backend import choose_video_backend
 
     distractor = check_distractor(distractor)
+    distractor_shape = check_distractor_shape(distractor_shape)
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
     root = Path(root).expanduser().resolve()
@@ -544,7 +627,7 @@ def record_sweep_dataset(root, num_episodes: int, seed: int = 0, *, image_size: 
     t0 = time.perf_counter()
     frames_total = ambiguous = 0
     with atomic_directory(root, overwrite) as tmp:
-        env = SO101SweepEnv(image_size, image_size, distractor=distractor)
+        env = SO101SweepEnv(image_size, image_size, distractor=distractor, distractor_shape=distractor_shape)
         segment = RobotSegmenter(reference_scene_model(), image_size)
         try:
             ds = LeRobotDataset.create(repo_id=f"local/{root.name}", fps=FPS, root=tmp, robot_type="so101",
@@ -569,13 +652,23 @@ def record_sweep_dataset(root, num_episodes: int, seed: int = 0, *, image_size: 
                 "env": {"gym_id": GYM_ID, "env_type": ENV_TYPE, "fps": FPS, "image_size": image_size, "task": TASK,
                         "stroke_frames": STROKE_FRAMES, "n_strokes": N_STROKES, "pre_roll_strokes": PRE_ROLL_STROKES,
                         "pan_end": PAN_END, "distractor": distractor or "",
-                        **({"spinner": {"gain": SPINNER_GAIN, "steps": SPINNER_STEPS, "center_m": SPINNER_CENTER_M,
-                                        "radius_m": SPINNER_RADIUS_M, "hand": SPINNER_HAND}} if distractor else {})},
+                        **({"distractor_shape": distractor_shape, **distractor_geometry(distractor_shape)}
+                           if distractor else {})},
                 "calibration": {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in calib.items()},
                 "joint_names": list(JOINT_NAMES)}
         (tmp / RECORDING_META).write_text(json.dumps(meta, indent=1))
         (tmp / "meta" / "so101_front.yaml").write_text(embodiment_yaml_text(calib))
     return report
+
+
+def distractor_geometry(shape: str) -> dict:
+    """The distractor's constants a recording keeps (RECORDING_META's env section)."""
+    spinner = {"gain": SPINNER_GAIN, "steps": SPINNER_STEPS, "center_m": SPINNER_CENTER_M,
+               "radius_m": SPINNER_RADIUS_M, "hand": SPINNER_HAND}
+    if shape == "spinner":
+        return {"spinner": spinner}
+    return {"spinner": {k: spinner[k] for k in ("gain", "steps")},
+            "stripes": {"center_m": STRIPES_CENTER_M, "size_m": STRIPES_SIZE_M, "period_m": STRIPES_PERIOD_M}}
 
 
 def episode_seeds(num_episodes: int, seed: int) -> list[int]:
@@ -584,9 +677,11 @@ def episode_seeds(num_episodes: int, seed: int) -> list[int]:
     return [int(s) for s in np.random.default_rng(seed).integers(0, 2**31 - 1, size=num_episodes)]
 
 
-def check_recording(root, num_episodes: int, seed: int, distractor: str | None = None) -> None:
-    """Refuse a recording at ``root`` that is not record_sweep_dataset(num_episodes, seed, distractor=distractor)
-    (an experiment asked for other episodes, or another spinner, than the ones on disk), naming both."""
+def check_recording(root, num_episodes: int, seed: int, distractor: str | None = None,
+                    distractor_shape: str = "spinner") -> None:
+    """Refuse a recording at ``root`` that is not record_sweep_dataset(num_episodes, seed, distractor=distractor,
+    distractor_shape=distractor_shape) (an experiment asked for other episodes, or another distractor, than the ones
+    on disk), naming both."""
     meta_path = Path(root) / RECORDING_META
     if not meta_path.is_file():
         raise FileNotFoundError(f"{meta_path}: not a sweep recording (no {RECORDING_META})")
@@ -595,6 +690,11 @@ def check_recording(root, num_episodes: int, seed: int, distractor: str | None =
     if held != asked:
         raise ValueError(f"{meta_path}: the recording's distractor is {held or 'none'!r}, expected "
                          f"{asked or 'none'!r}; record it again elsewhere or ask for what it holds")
+    if asked:  # recordings made before the stripes existed hold a spinner
+        held_shape, shape = meta["env"].get("distractor_shape", "spinner"), check_distractor_shape(distractor_shape)
+        if held_shape != shape:
+            raise ValueError(f"{meta_path}: the recording's distractor shape is {held_shape!r}, expected {shape!r}; "
+                             "record it again elsewhere or ask for what it holds")
     found = meta["report"]["episode_seeds"]
     if found != episode_seeds(num_episodes, seed):
         raise ValueError(f"{meta_path}: the recording holds {len(found)} episodes (first reset seeds {found[:2]}), "
@@ -624,29 +724,34 @@ def main(argv=None):
     r.add_argument("--label", action="store_true", help="also compute the flow labels (label sidecar)")
     r.add_argument("--distractor", default="", choices=["", *DISTRACTORS],
                    help="the spinner in the head camera (default: none)")
-    m = sub.add_parser("motion", help="pixels per frame the robot and the spinner move in the head camera")
+    m = sub.add_parser("motion", help="pixels per frame the robot and the distractor move in the head camera")
     m.add_argument("--seeds", type=int, default=5)
     m.add_argument("--distractor", default="correlated", choices=list(DISTRACTORS))
-    pic = sub.add_parser("picture", help="draw the head camera's frames with the spinner, correlated and anticorrelated")
+    pic = sub.add_parser("picture", help="draw the head camera's frames with the distractor, correlated and "
+                                         "anticorrelated")
     pic.add_argument("--out", required=True, type=Path)
     pic.add_argument("--seed", type=int, default=0)
+    for sp in (r, m, pic):
+        sp.add_argument("--distractor-shape", default="spinner", choices=list(DISTRACTOR_SHAPES))
     r.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     if a.cmd == "record":
         rep = record_sweep_dataset(a.root, a.num_episodes, a.seed, image_size=a.image_size, overwrite=a.overwrite,
-                                   progress=not a.no_progress, distractor=a.distractor or None)
+                                   progress=not a.no_progress, distractor=a.distractor or None,
+                                   distractor_shape=a.distractor_shape)
         print(rep)
         if a.label:
             print(label_sweep_dataset(a.root))
     elif a.cmd == "picture":
-        print(distractor_picture(a.out, a.seed))
+        print(distractor_picture(a.out, a.seed, distractor_shape=a.distractor_shape))
     else:
-        runs = [image_motion(s, a.distractor) for s in episode_seeds(a.seeds, 0)]
+        runs = [image_motion(s, a.distractor, distractor_shape=a.distractor_shape) for s in episode_seeds(a.seeds, 0)]
         keys = ("robot_px_per_frame", "robot_all_px_per_frame", "robot_p90_px_per_frame", "spinner_px_per_frame",
                 "ratio")
         print(json.dumps({"episodes": len(runs), **{k: float(np.mean([r[k] for r in runs])) for k in keys},
                           "ratio_min": float(min(r["ratio"] for r in runs)),
-                          "spinner_sense": sorted({v for r in runs for v in r["spinner_sense"]})}, indent=1))
+                          "spinner_sense": sorted({v for r in runs for v in r["spinner_sense"]}),
+                          "image_sense": sorted({v for r in runs for v in r["image_sense"]})}, indent=1))
 
 
 if __name__ == "__main__":
