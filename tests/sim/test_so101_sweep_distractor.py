@@ -37,9 +37,9 @@ def _env():
     return env
 
 
-def _frames(distractor, seed=SEED, ts=range(20, 41, 2), options=None):
+def _frames(distractor, seed=SEED, ts=range(20, 41, 2), options=None, shape="spinner"):
     """{t: image} along the demonstration of reset(seed), and the joints."""
-    env = SO101SweepEnv(distractor=distractor)
+    env = SO101SweepEnv(distractor=distractor, distractor_shape=shape)
     try:
         obs, _ = env.reset(seed=seed, options=options)
         joints = scripted_joints(env.posture)
@@ -92,9 +92,38 @@ def test_spinner_moves_more_than_the_robot_in_the_head_camera():
         m["spinner_px_per_frame"], rel=0.02)
 
 
-def test_robot_pixels_are_unchanged_by_the_spinner_behind_it():
-    """The spinner is behind the arm: wherever the robot is (its segmentation, one pixel in from its edge, where
-    anti-aliasing blends in the background), the frame is the same with and without it."""
+def test_stripes_scroll_the_way_the_arm_moves_correlated_and_the_other_way_anticorrelated():
+    """The stronger distractor: the stripes' image motion, frame to frame, has the sign of the arm's horizontal image
+    motion at every moving frame when correlated and the opposite when anticorrelated, and it moves more pixels than
+    the arm's moving links; in the rendered frames the band's black pixels shift the same way."""
+    m = so101_sweep.image_motion(SEED, "correlated", distractor_shape="stripes")
+    anti = so101_sweep.image_motion(SEED, "anticorrelated", distractor_shape="stripes")
+    moving = np.asarray(m["spinner_sense"]) != 0
+    assert moving.sum() > 80
+    assert set(np.asarray(m["image_sense"])[moving]) == {1}, m["image_sense"]
+    assert set(np.asarray(anti["image_sense"])[moving]) == {-1}, anti["image_sense"]
+    assert m["spinner_px_per_frame"] > 1.2 * m["robot_px_per_frame"], m
+    assert anti["spinner_px_per_frame"] == pytest.approx(m["spinner_px_per_frame"], rel=1e-6)
+    plain, joints = _frames(None, ts=(24, 28))
+    env = SO101SweepEnv()
+    x = {t: so101_sweep.project(env, so101_sweep.robot_points(env, joints[t], moving_only=True))[:, 0] for t in (24, 28)}
+    env.close()
+    arm = np.sign(np.mean(x[28] - x[24]))  # the arm's moving links across the image, t=24 -> 28
+    for distractor, sense in (("correlated", 1), ("anticorrelated", -1)):
+        frames, _ = _frames(distractor, ts=(24, 28), shape="stripes")
+        rows = {t: (np.any(img != plain[t], -1) & (img.max(-1) < 40))[:20] for t, img in frames.items()}  # band's top
+        assert all(r.sum() > 200 for r in rows.values()), {t: int(r.sum()) for t, r in rows.items()}
+        # the black stripes' columns, as a 1-D profile: its shift from t=24 to t=28 by cross-correlation
+        prof = {t: r.mean(0) - r.mean() for t, r in rows.items()}
+        lags = range(-30, 31)
+        shift = max(lags, key=lambda k: float(np.dot(np.roll(prof[24], k), prof[28])))
+        assert abs(shift) >= 4 and np.sign(shift) == sense * arm, (distractor, shift, arm)
+
+
+@pytest.mark.parametrize("shape", ["spinner", "stripes"])
+def test_robot_pixels_are_unchanged_by_the_distractor_behind_it(shape):
+    """The spinner (the stripes) is behind the arm: wherever the robot is (its segmentation, one pixel in from its
+    edge, where anti-aliasing blends in the background), the frame is the same with and without it."""
     from scipy.ndimage import binary_erosion
 
     from lerobot_temporalflow.sim.so101_env import RobotSegmenter, render_twin_model
@@ -106,7 +135,7 @@ def test_robot_pixels_are_unchanged_by_the_spinner_behind_it():
     seg = RobotSegmenter(render_twin_model(), so101_sweep.IMAGE_SIZE)
     try:
         plain, _ = _frames(None, ts=range(0, 100, 3))
-        spun, _ = _frames("correlated", ts=range(0, 100, 3))
+        spun, _ = _frames("correlated", ts=range(0, 100, 3), shape=shape)
         overlap = 0
         for t in plain:
             robot = seg(joints[t])
@@ -118,7 +147,8 @@ def test_robot_pixels_are_unchanged_by_the_spinner_behind_it():
         seg.close()
 
 
-def test_one_frame_tells_no_more_with_the_spinner_correlated_or_anticorrelated():
+@pytest.mark.parametrize("shape", ["spinner", "stripes"])
+def test_one_frame_tells_no_more_with_the_distractor_correlated_or_anticorrelated(shape):
     """For every state the spinner's angle is uniform on its SPINNER_STEPS steps in both settings: theta0 is uniform
     on them and the angle is theta0 shifted by a function of the pan (a bijection of the cycle). So the single-frame
     distribution of image given state is the same correlated and anticorrelated: an anticorrelated frame is the
@@ -136,14 +166,15 @@ def test_one_frame_tells_no_more_with_the_spinner_correlated_or_anticorrelated()
     env.reset(seed=SEED)
     joints, phase = scripted_joints(env.posture), env.spinner_phase
     env.close()
-    anti, _ = _frames("anticorrelated", ts=(25,), options={"spinner_phase": phase})
+    anti, _ = _frames("anticorrelated", ts=(25,), options={"spinner_phase": phase}, shape=shape)
     shift = spinner_steps("correlated", 0, joints[25, 0])
-    corr, _ = _frames("correlated", ts=(25,), options={"spinner_phase": (phase - 2 * shift) % SPINNER_STEPS})
+    corr, _ = _frames("correlated", ts=(25,), options={"spinner_phase": (phase - 2 * shift) % SPINNER_STEPS},
+                      shape=shape)
     assert np.array_equal(anti[25], corr[25])
     plain, _ = _frames(None, ts=(25,))
     assert not np.array_equal(anti[25], plain[25])
     # twins: frames 30 and 50 are the same pose going right and going left
-    twins, _ = _frames("correlated", ts=(30, 50))
+    twins, _ = _frames("correlated", ts=(30, 50), shape=shape)
     assert np.array_equal(twins[30], twins[50])
     # theta0 is drawn uniformly per episode (a chi-square over 8 bins of 400 episodes' draws, p > 0.001)
     env = SO101SweepEnv(16, 16, distractor="correlated")
@@ -211,6 +242,12 @@ def test_unknown_distractors_are_refused_and_lerobot_eval_can_run_anticorrelated
     assert str(err.value) == message
     with pytest.raises(ValueError, match="distractor='sideways'"):
         so101_sweep.record_sweep_dataset(tmp_path / "x", 1, distractor="sideways")
+    shape_message = "distractor_shape='blob': expected one of 'spinner', 'stripes'"
+    with pytest.raises(ValueError) as err:
+        SO101SweepEnv(distractor="correlated", distractor_shape="blob")
+    assert str(err.value) == shape_message
+    with pytest.raises(ValueError, match=shape_message):
+        so101_sweep.record_sweep_dataset(tmp_path / "x", 1, distractor="correlated", distractor_shape="blob")
     assert not (tmp_path / "x").exists()
 
     @dataclass
@@ -220,6 +257,13 @@ def test_unknown_distractors_are_refused_and_lerobot_eval_can_run_anticorrelated
     with pytest.raises(Exception) as err:  # draccus wraps the config's ValueError
         draccus.parse(config_class=EvalArgs, args=["--env.type=so101_sweep", "--env.distractor=sideways"])
     assert message in str(err.value.__cause__)
+    with pytest.raises(Exception) as err:
+        draccus.parse(config_class=EvalArgs, args=["--env.type=so101_sweep", "--env.distractor=correlated",
+                                                   "--env.distractor_shape=blob"])
+    assert shape_message in str(err.value.__cause__)
+    cfg = draccus.parse(config_class=EvalArgs, args=["--env.type=so101_sweep", "--env.distractor=correlated",
+                                                     "--env.distractor_shape=stripes"]).env
+    assert cfg.gym_kwargs["distractor_shape"] == "stripes"
     res = subprocess.run([sys.executable, "-m", "lerobot_temporalflow.sim.so101_sweep", "record",
                           f"--root={tmp_path / 'y'}", "--num-episodes=1", "--distractor=sideways"], env=_env(),
                          capture_output=True, text=True, timeout=120, cwd="/")
@@ -322,3 +366,11 @@ def test_runner_records_the_distractor_regime_and_refuses_a_recording_of_another
                          timeout=300, cwd=tmp_path)
     assert res.returncode != 0 and "the recording's distractor is 'correlated', expected 'none'" in res.stderr, \
         (res.stdout + res.stderr)[-3000:]
+    res = subprocess.run([*cmd, "--distractor-shape=stripes"], env=_env(), capture_output=True, text=True,
+                         timeout=300, cwd=tmp_path)  # the spinner's recordings are not the stripes'
+    assert res.returncode != 0 and "the recording's distractor shape is 'spinner', expected 'stripes'" in \
+        res.stderr, (res.stdout + res.stderr)[-3000:]
+    res = subprocess.run([c for c in cmd if c != "--distractor"] + ["--distractor-shape=stripes"], env=_env(),
+                         capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert res.returncode == 2 and "--distractor-shape stripes is the distractor regime's: add --distractor" in \
+        res.stderr, res.stderr[-3000:]
