@@ -515,7 +515,10 @@ from lerobot_temporalflow.inference.remote_server import main
 main()
 """
 SLOW_FAULTS = ("Active motion buffer exhausted: action starvation grace expired",
-               "Dispatched action source observation is too old")
+               "Dispatched action source observation is too old",
+               # ran dry too, and the request in flight passed action_timeout_s first: a turnaround over 5 s, which
+               # a 2-core box under four processes reached (5.3 s for the 2.0 s delay)
+               "Action request deadline exceeded while waiting for fresh actions")
 HORIZON_S, TICK_S = 16 / FPS, 1 / FPS  # n_action_steps=16 at 5 Hz: 3.2 s; one control tick 0.2 s
 
 
@@ -549,8 +552,8 @@ def test_faults_at_lerobots_defaults_follow_the_turnaround_rule(checkpoint, lab,
     the robot keeps going while horizon - T >= T (about T <= 1.5 s of a 3.2 s horizon), and otherwise runs dry and
     faults once the starvation grace (1 s) passes without a chunk.
     1. +0.6 s per chunk: keeps going; every merged chunk has usable = 16 - trimmed, trimmed = the ticks of its T.
-    2. +2.0 s per chunk: T > horizon / 2: one fault (ran dry: 'action starvation grace expired', or an action older
-       than max_observation_age_s), no action after it.
+    2. +2.0 s per chunk: T > horizon / 2: one fault (ran dry: 'action starvation grace expired', or the request's
+       deadline while dry, or an action older than max_observation_age_s), no action after it.
     3. A reply that never comes (SIGSTOP with a chunk in flight): the fault comes when the buffered actions are
        played plus the starvation grace, long before action_timeout_s.
     4. lerobot-rollout, server killed: ends with one of the three messages docs/deploy.md lists."""
