@@ -277,7 +277,12 @@ def distractor_table(done: list[dict]) -> list[str]:
         return []
     bound_c = primary_split(with_anti[0]["heldout"])["flow_matching_bound"]
     bound_a = primary_split(with_anti[0][ANTI]["heldout"])["flow_matching_bound"]
-    lines = ["", "Distractor: the spinner in the head camera turns with the pan in training and in the correlated "
+    shapes = sorted({d.get("distractor_shape", "spinner") for d in with_anti})  # results before the stripes: spinner
+    if len(shapes) > 1:
+        raise ValueError(f"one table of distractor results holds the shapes {shapes}: keep each in its own --results")
+    mover = {"spinner": "the spinner in the head camera turns",
+             "stripes": "the stripes behind the arm scroll"}[shapes[0]]
+    lines = ["", f"Distractor: {mover} with the pan in training and in the correlated "
              "held-out episodes, against it in the anticorrelated ones (the same episodes, seeds and draws per "
              f"frame; the labels robot-only). Single-frame bound on the primary frames: {bound_c:.4f} correlated, "
              f"{bound_a:.4f} anticorrelated (one frame shows the same in both). Each cell: correlated → "

@@ -327,6 +327,17 @@ def test_table_sets_each_row_correlated_beside_anticorrelated_with_the_paired_ch
     l0 = next(x for x in text.splitlines() if x.startswith("| queries_l0 | 2 |") and "→" in x)
     assert "| +0.3333 ± 0.0000 → +0.5333 ± 1.2706 | +0.1000 ± 0.0000 / +0.3000 ± 0.0000 | +0.2000 ± 1.2706 |" in l0
     assert "| +50.0 ± 0.0 % → -25.0 ± 0.0 % |" in l0  # the swapped diagnostic, correlated → anticorrelated
+    assert "Distractor: the spinner in the head camera turns with the pan" in text  # results without a shape
+    stripes = tmp_path / "stripes"
+    stripes.mkdir()
+    for seed in (0, 1):
+        (stripes / f"pi05_seed{seed}.json").write_text(json.dumps(
+            {**_result("pi05", seed, base.tolist(), base.tolist()), "distractor_shape": "stripes"}))
+    assert "Distractor: the stripes behind the arm scroll with the pan" in tables.table(tmp_path / "out", stripes)
+    (stripes / "queries_l0_seed0.json").write_text(json.dumps(_result("queries_l0", 0, base.tolist(),
+                                                                      base.tolist())))
+    with pytest.raises(ValueError, match=r"holds the shapes \['spinner', 'stripes'\]"):
+        tables.table(tmp_path / "out", stripes)
     # a result of another spinner setting in the same table is refused, as another budget is
     plain = _result("queries_l1", 0, base.tolist())
     del plain["distractor"]
