@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_temporalflow.experiments.statistics import (
-    across_seeds, format_interval, per_episode_interval, t_interval, wilson_interval)
+    across_seeds, format_interval, per_episode_interval, wilson_interval)
 
 
 # name -> (history_mode, flow_loss_weight or None, MEM (frames, stride) or None)
@@ -203,7 +203,7 @@ def table(root: Path, results: Path | None = None) -> str:
         excess = [bound_excess(r["heldout"]) for r in rs]
         excess_s = " / ".join("–" if e is None else f"{e[0]:+.4f} ± {e[1]:.4f}" for e in excess)
         means = [e[0] for e in excess if e is not None]
-        across = "{:+.4f} ± {:.4f}".format(*t_interval(means)) if len(means) > 1 else "–"
+        across = format_interval(means, signed=True) if len(means) > 1 else "–"  # one seed: no spread to show
         pre = [r["heldout"]["pre_roll"]["flow_matching_loss"] for r in rs if "pre_roll" in r["heldout"]]
         replans = [r["eval"]["replans"] for r in rs if "replans" in r["eval"]]
         right = (f"{sum(p['right_way'] for p in replans)}/{sum(p['replans'] for p in replans)}, ends reached "
@@ -301,8 +301,7 @@ def distractor_table(done: list[dict]) -> list[str]:
 
         def excess(side):
             means = [e[0] for e in (bound_excess(r["heldout"]) for r in side) if e is not None]
-            return "{:+.4f} ± {:.4f}".format(*t_interval(means)) if len(means) > 1 else \
-                (f"{means[0]:+.4f}" if means else "–")
+            return format_interval(means, signed=True)
 
         def split_of(key):
             return lambda side: interval([primary_split(r["heldout"])[key] for r in side])
@@ -316,7 +315,7 @@ def distractor_table(done: list[dict]) -> list[str]:
 
         changes = [flip_change(r) for r in rs]
         per = " / ".join(f"{m:+.4f} ± {h:.4f}" for m, h in changes)
-        across = "{:+.4f} ± {:.4f}".format(*t_interval([m for m, _ in changes])) if len(changes) > 1 else "–"
+        across = format_interval([m for m, _ in changes], signed=True) if len(changes) > 1 else "–"
         lines.append(
             f"| {row} | {len(rs)} | {both(split_of('flow_matching_loss'))} | {both(excess)} | {per} | {across} | "
             f"{both(split_of('sampled_error'))} | "
@@ -370,8 +369,7 @@ def earlier_checkpoints_table(results: Path | None) -> list[str]:
             if not rs:
                 continue
             means = [e[0] for e in (bound_excess(r["heldout"]) for r in rs) if e is not None]
-            across = "{:+.4f} ± {:.4f}".format(*t_interval(means)) if len(means) > 1 else \
-                ("–" if not means else f"{means[0]:+.4f}")
+            across = format_interval(means, signed=True)
             lines.append(f"| {step} | {row} | {len(rs)} | "
                          f"{interval([primary_split(r['heldout'])['flow_matching_loss'] for r in rs])} | {across} |")
     for step in steps:
