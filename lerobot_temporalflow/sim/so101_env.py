@@ -25,6 +25,7 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 from lerobot.envs.configs import EnvConfig
@@ -289,6 +290,9 @@ class SO101FrontCameraEnvConfig(SimEnvConfig):
     ``observation_height`` x ``observation_width``. Not an env type itself."""
 
     CAMERAS = {CAMERA: (IMAGE_SIZE, IMAGE_SIZE)}
+    # the recordings' observation.state / action names (each env type its own; empty: LeRobot's state_<i>)
+    STATE_NAMES: ClassVar[tuple[str, ...]] = ()
+    ACTION_NAMES: ClassVar[tuple[str, ...]] = ()
 
     observation_height: int = IMAGE_SIZE
     observation_width: int = IMAGE_SIZE
@@ -302,6 +306,17 @@ class SO101FrontCameraEnvConfig(SimEnvConfig):
     def camera_shapes(self) -> dict[str, tuple[int, int]]:
         return {CAMERA: (self.observation_height, self.observation_width)}
 
+    def sim_settings(self) -> dict:
+        """LeRobot's gym settings with the recordings' state and action names: `--robot.type=sim` then declares
+        what a checkpoint trained on them serves (`lerobot-rollout` compares names; LeRobot's default is
+        state_<i>/command_<i>)."""
+        settings = super().sim_settings()
+        if self.STATE_NAMES:
+            settings["state_names"] = tuple(self.STATE_NAMES)
+        if self.ACTION_NAMES:
+            settings["action_names"] = tuple(self.ACTION_NAMES)
+        return settings
+
     def env_kwargs(self) -> dict:
         return {"observation_height": self.observation_height, "observation_width": self.observation_width}
 
@@ -313,6 +328,7 @@ class SO101PickPlaceEnv(SO101FrontCameraEnvConfig):
 
     GYM_ID = GYM_ID
     STATE_DIM, ACTION_DIM = STATE_DIM, ACTION_DIM
+    STATE_NAMES, ACTION_NAMES = tuple(STATE_NAMES), tuple(ACTION_NAMES)
 
     task: str | None = "SO101PickPlaceGoal-v0"
     fps: int = FPS
@@ -328,12 +344,6 @@ class SO101PickPlaceEnv(SO101FrontCameraEnvConfig):
         if self.action_scale <= 0:
             raise ValueError(f"action_scale must be positive, got {self.action_scale}")
         check_spawn_jitter(self.spawn_jitter)
-
-    def sim_settings(self) -> dict:
-        """LeRobot's gym settings with the recordings' state and action names: `--robot.type=sim` then declares
-        what a checkpoint trained on them serves (`lerobot-rollout` compares names; LeRobot's default is
-        state_<i>/command_<i>)."""
-        return {**super().sim_settings(), "state_names": tuple(STATE_NAMES), "action_names": tuple(ACTION_NAMES)}
 
     def env_kwargs(self) -> dict:
         return {**super().env_kwargs(), "random_block_position": self.random_block_position,

@@ -383,6 +383,7 @@ class SO101SweepEnvConfig(SO101FrontCameraEnvConfig):
 
     GYM_ID = GYM_ID
     STATE_DIM = ACTION_DIM = len(JOINT_NAMES)
+    STATE_NAMES, ACTION_NAMES = tuple(STATE_NAMES), tuple(ACTION_NAMES)
 
     task: str | None = "SO101Sweep-v0"
     fps: int = FPS

@@ -201,6 +201,18 @@ def test_lerobot_make_env_builds_the_sweep_from_its_env_type():
     with pytest.raises(Exception) as err:  # draccus wraps the config's ValueError
         draccus.parse(config_class=EvalArgs, args=["--env.type=so101_sweep", "--env.episode_length=10"])
     assert "episode_length=10: the sweep needs 100 steps" in str(err.value.__cause__)
+    # `--robot.type=sim` declares the recording's state / action names (lerobot-rollout compares them), not
+    # LeRobot's state_<i>; the pick-place env keeps its own
+    from lerobot_temporalflow.sim.so101 import dataset_features as pick_features
+    from lerobot_temporalflow.sim.so101_env import SO101PickPlaceEnv
+
+    features = so101_sweep.dataset_features(64, 64)
+    settings = cfg.sim_settings()
+    assert list(settings["state_names"]) == features["observation.state"]["names"] == so101_sweep.STATE_NAMES
+    assert list(settings["action_names"]) == features["action"]["names"] == so101_sweep.ACTION_NAMES
+    pick, pick_feat = SO101PickPlaceEnv().sim_settings(), pick_features(64, 64)
+    assert list(pick["state_names"]) == pick_feat["observation.state"]["names"] != so101_sweep.STATE_NAMES
+    assert list(pick["action_names"]) == pick_feat["action"]["names"]
 
 
 def test_eval_observations_are_the_recorded_training_frames_bit_for_bit(recording):
