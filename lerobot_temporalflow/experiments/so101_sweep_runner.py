@@ -456,7 +456,8 @@ def main(argv=None, description: str | None = None):
                         "across the whole view (sim.so101_sweep.DISTRACTOR_SHAPES)")
     p.add_argument("--record-only", action="store_true",
                    help="record and label the recordings (and the single-frame proof), and stop")
-    p.add_argument("--jobs", type=int, default=1)
+    p.add_argument("--jobs", type=int, default=1,
+                   help="row-seeds (or --offline-at measures) run at once, one core each")
     p.add_argument("--nice", type=int, default=10)
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--table", action="store_true", help="print the table of finished row-seeds and stop")
@@ -489,8 +490,10 @@ def main(argv=None, description: str | None = None):
         return refresh_replans(root, a)
     if a.curve:
         return [success_curve(root, row, seed, a) for row in a.rows for seed in seeds]
-    if a.offline_at is not None:
-        return [offline_at(root, row, seed, step, a) for step in a.offline_at for seed in seeds for row in a.rows]
+    if a.offline_at is not None:  # each measure its own subprocess (measure_stage): --jobs of them at once
+        todo = [(row, seed, step) for step in a.offline_at for seed in seeds for row in a.rows]
+        with ThreadPoolExecutor(max_workers=a.jobs) as pool:
+            return list(pool.map(lambda rss: offline_at(root, rss[0], rss[1], rss[2], a), todo))
     if a.eval_settings is not None:
         names = a.eval_settings or list(EVAL_SETTINGS)
         return [eval_settings(root, row, seed, a, names) for row in a.rows for seed in seeds]

@@ -328,8 +328,9 @@ def test_experiment_runs_every_stage_and_resumes_a_killed_training(tmp_path):
     assert re.search(r"init_from_pi05=\S+/pi05/seed0/\S+: backbone loaded; 23 new temporal parameters start fresh: "
                      r"\['model\.temporal\.tokens\.frame_embed'", log), log[-3000:]
     # where the rows had got by an earlier checkpoint (issue 32: does the flow term get the queries there sooner?)
-    res = subprocess.run([*base, "--rows", "pi05", "queries_l1", "--offline-at", "2"], env=_env(), capture_output=True,
-                         text=True, timeout=900, cwd=tmp_path)
+    # (both rows' measures at once: --jobs)
+    res = subprocess.run([*base, "--rows", "pi05", "queries_l1", "--offline-at", "2", "--jobs=2"], env=_env(),
+                         capture_output=True, text=True, timeout=900, cwd=tmp_path)
     assert res.returncode == 0, (res.stdout + res.stderr)[-4000:]
     at2 = json.loads((tmp_path / "kept" / "queries_l1_seed0_at2.json").read_text())
     assert at2["steps"] == 2 and at2["trained_steps"] == 4 and at2["heldout"]["primary"]["frames"] == 152
