@@ -493,7 +493,7 @@ def main(argv=None, description: str | None = None):
     if a.offline_at is not None:  # each measure its own subprocess (measure_stage): --jobs of them at once
         todo = [(row, seed, step) for step in a.offline_at for seed in seeds for row in a.rows]
         with ThreadPoolExecutor(max_workers=a.jobs) as pool:
-            return list(pool.map(lambda rss: offline_at(root, rss[0], rss[1], rss[2], a), todo))
+            return list(pool.map(lambda job: offline_at(root, *job, a), todo))  # job: (row, seed, step)
     if a.eval_settings is not None:
         names = a.eval_settings or list(EVAL_SETTINGS)
         return [eval_settings(root, row, seed, a, names) for row in a.rows for seed in seeds]
