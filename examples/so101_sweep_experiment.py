@@ -27,7 +27,9 @@ the diagnostic run on both, and a table sets them side by side per row with the 
 correlated). The labels stay robot-only. A row that reads "whatever moves" pays for it on the flipped episodes; a
 single-frame row cannot (the single-frame distribution is the same in both: so101_sweep.DISTRACTORS).
 --distractor-shape stripes puts a stronger mover there instead: a band of stripes behind the arm across the whole
-view, scrolling the way the arm moves in the image (so101_sweep.DISTRACTOR_SHAPES).
+view, scrolling the way the arm moves in the image (so101_sweep.DISTRACTOR_SHAPES). --pan-end 0.2 sweeps a
+smaller amplitude (0.7 rad by default): the robot's motion small in the image beside the distractor's, which keeps
+its own (so101_sweep.distractor_gain).
 
 Each row-seed writes its stages under OUT/runs/<row>/seed<k>/ and skips what exists; a killed training resumes from
 its last checkpoint (`lerobot-train --resume=true`, a checkpoint every --save-every steps), so the whole table

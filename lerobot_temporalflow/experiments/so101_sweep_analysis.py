@@ -38,10 +38,11 @@ import numpy as np
 from lerobot_temporalflow.sim.so101_env import JOINT_NAMES
 from lerobot_temporalflow.sim.so101_sweep import (
     CAMERA_KEY,
-    END_TOLERANCE,
     EPISODE_LENGTH,
+    PAN_END,
     STROKE_FRAMES,
     SO101SweepEnvConfig,
+    end_tolerance,
     pan_profile,
     scripted_joints,
 )
@@ -270,10 +271,11 @@ def single_frame_bound(root, train_root=None, normalize=None, chunk_size: int = 
 
 
 # ----------------------------------------------------------------------------------------------- closed loop
-def demo_continuation(here: float, direction: int, n: int, stroke_frames: int = STROKE_FRAMES) -> tuple[np.ndarray, int]:
-    """(n,) the pan targets the demonstration takes from the profile pose nearest ``here`` going ``direction``: on
-    to that end, then back; and the number of steps until it is at the end."""
-    profile = pan_profile(stroke_frames)
+def demo_continuation(here: float, direction: int, n: int, stroke_frames: int = STROKE_FRAMES,
+                      pan_end: float = PAN_END) -> tuple[np.ndarray, int]:
+    """(n,) the pan targets the demonstration (of amplitude ``pan_end``) takes from the profile pose nearest
+    ``here`` going ``direction``: on to that end, then back; and the number of steps until it is at the end."""
+    profile = pan_profile(stroke_frames, pan_end)
     k = int(np.argmin(np.abs(profile - here)))
     to_end = (stroke_frames - k) if direction > 0 else k
     path, d = [], direction
@@ -285,10 +287,10 @@ def demo_continuation(here: float, direction: int, n: int, stroke_frames: int = 
     return np.asarray(path), to_end
 
 
-def demo_roughness(stroke_frames: int = STROKE_FRAMES) -> float:
+def demo_roughness(stroke_frames: int = STROKE_FRAMES, pan_end: float = PAN_END) -> float:
     """RMS second difference (radians) of the demonstration's own commanded pans: what a chunk that follows it has
     in replan_directions' ``roughness_rad`` (the cosine profile's curvature, the turns included)."""
-    pan = scripted_joints(np.zeros(len(JOINT_NAMES) - 1), stroke_frames=stroke_frames)[:, 0]
+    pan = scripted_joints(np.zeros(len(JOINT_NAMES) - 1), stroke_frames=stroke_frames, pan_end=pan_end)[:, 0]
     return float(np.sqrt(np.mean(np.diff(pan, 2) ** 2)))
 
 
@@ -304,32 +306,35 @@ def replan_directions(rollout_log, n_action_steps: int, stroke_frames: int = STR
     - ``error``: its mean squared distance to the right-way continuation (radians²): how precisely it is executed;
     - where the demonstration turns inside the chunk: ``turn_offset``, the chunk step after its extreme pan toward
       the needed end minus the demonstration's (negative: turns early), and ``reached``, whether the chunk came
-      within END_TOLERANCE of that end (what success counts).
+      within the env's end tolerance of that end (what success counts).
 
     Apart from them, the two measures of precision that need no history: ``at_end_rmse_rad``, the same error at the
     replans that start at an end (one way only: any single-frame policy can be exact there), and ``roughness_rad``,
     the RMS second difference of the commanded pans inside every chunk (demo_roughness for the demonstration).
-    Returns the summary, with the per-replan ``records`` unless ``keep_records`` is false."""
+    Each episode is compared with the demonstration of its own amplitude (its trace's ``pan_end``; PAN_END for a
+    trace written before the small-motion variant). Returns the summary, with the per-replan ``records`` unless ``keep_records`` is false."""
     records, at_end, curvature = [], [], []
     for episode, line in enumerate(Path(rollout_log).read_text().splitlines()):
         ep = json.loads(line)
         pan, target, next_end = (np.asarray(ep[k], float) for k in ("pan", "target_pan", "next_end"))
+        pan_end = float(ep.get("pan_end", PAN_END))
+        tolerance = end_tolerance(pan_end)
         for start in range(0, len(pan), n_action_steps):
             chunk = target[start: start + n_action_steps]
             curvature += (np.diff(chunk, 2) ** 2).tolist()  # (len(chunk) - 2,): none for a chunk of < 3 steps
             here, goal = pan[start], next_end[start]
             need = int(np.sign(goal - here))
-            right, to_end = demo_continuation(here, need, len(chunk), stroke_frames)
+            right, to_end = demo_continuation(here, need, len(chunk), stroke_frames, pan_end)
             error = float(np.mean((chunk - right) ** 2))
-            if abs(here - goal) <= END_TOLERANCE or abs(here + goal) <= END_TOLERANCE:
+            if abs(here - goal) <= tolerance or abs(here + goal) <= tolerance:
                 at_end.append(error)  # at an end: one way only, no history needed
                 continue
-            wrong, _ = demo_continuation(here, -need, len(chunk), stroke_frames)
+            wrong, _ = demo_continuation(here, -need, len(chunk), stroke_frames, pan_end)
             rec = {"episode": episode, "step": start, "pan": float(here), "error": error,
                    "right_way": bool(error < np.mean((chunk - wrong) ** 2))}
             if to_end < len(chunk):
                 rec["turn_offset"] = int(np.argmax(need * chunk)) + 1 - to_end
-                rec["reached"] = bool(np.min(np.abs(chunk - goal)) <= END_TOLERANCE)
+                rec["reached"] = bool(np.min(np.abs(chunk - goal)) <= tolerance)
             records.append(rec)
     right = [r["right_way"] for r in records]
     offsets = [r["turn_offset"] for r in records if "turn_offset" in r]
@@ -348,10 +353,11 @@ def replan_directions(rollout_log, n_action_steps: int, stroke_frames: int = STR
 
 
 def single_frame_oracle_success(n_episodes: int, n_action_steps: int = 16, seed: int = 100_000,
-                                 episode_length: int = EPISODE_LENGTH, rollout_log=None) -> dict:
+                                 episode_length: int = EPISODE_LENGTH, rollout_log=None,
+                                 pan_end: float = PAN_END) -> dict:
     """The closed-loop ceiling of any single-frame policy: LeRobot's own evaluation loop
     (lerobot.scripts.lerobot_eval.eval_policy_all, what lerobot-eval runs) of SingleFrameOracle on
-    ``--env.type=so101_sweep``. Returns ``successes``, ``n`` and the rollouts' replan_directions summary."""
+    ``--env.type=so101_sweep`` (of amplitude ``pan_end``). Returns ``successes``, ``n`` and the rollouts' replan_directions summary."""
     import tempfile
 
     import torch
@@ -375,7 +381,8 @@ def single_frame_oracle_success(n_episodes: int, n_action_steps: int = 16, seed:
         def __init__(self):
             super().__init__(TemporalFlowConfig(n_action_steps=n_action_steps))
             self.rng = np.random.default_rng(seed)
-            self.pan = scripted_joints(np.zeros(len(JOINT_NAMES) - 1))[:, 0]  # (T + 1,), the same in every episode
+            # (T + 1,), the same in every episode
+            self.pan = scripted_joints(np.zeros(len(JOINT_NAMES) - 1), pan_end=pan_end)[:, 0]
             self.queue: list[np.ndarray] = []
 
         def reset(self):
@@ -403,7 +410,7 @@ def single_frame_oracle_success(n_episodes: int, n_action_steps: int = 16, seed:
 
     with tempfile.TemporaryDirectory() as tmp:
         log = Path(rollout_log) if rollout_log else Path(tmp) / "rollouts.jsonl"
-        cfg = SO101SweepEnvConfig(episode_length=episode_length, rollout_log=str(log))
+        cfg = SO101SweepEnvConfig(episode_length=episode_length, rollout_log=str(log), pan_end=pan_end)
         envs = make_env(cfg, n_envs=1)
         env_pre, env_post = cfg.get_env_processors()
         identity = PolicyProcessorPipeline(steps=[])

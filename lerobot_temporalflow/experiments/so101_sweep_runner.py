@@ -145,6 +145,22 @@ def distractor_shape(a) -> str:
     return getattr(a, "distractor_shape", "spinner")
 
 
+def pan_end(a) -> float:
+    """The sweep's amplitude of an experiment (--pan-end, checked; so101_sweep.PAN_END where it is not given)."""
+    from lerobot_temporalflow.sim.so101_sweep import PAN_END, check_pan_end
+
+    value = getattr(a, "pan_end", None)
+    return PAN_END if value is None else check_pan_end(value)
+
+
+def variant_fields(a) -> dict:
+    """What a result keeps of the experiment's task variant beyond the distractor: the amplitude where it is not the
+    default (results measured before the small-motion variant have none: the default)."""
+    from lerobot_temporalflow.sim.so101_sweep import PAN_END
+
+    return {} if pan_end(a) == PAN_END else {"pan_end": pan_end(a)}
+
+
 def recordings(a) -> list[tuple[str, int, int, str | None]]:
     """(name under OUT/data, episodes, data seed, distractor) of every recording the experiment needs."""
     spin = "correlated" if a.distractor else None
@@ -167,6 +183,7 @@ def eval_stage(run: Path, ckpt: Path, a, out: Path | None = None, policy_overrid
                     "--env.type=so101_sweep", f"--env.episode_length={a.eval_length}",
                     *(["--env.distractor=correlated", f"--env.distractor_shape={distractor_shape(a)}"]
                       if getattr(a, "distractor", False) else []),
+                    *(f"--env.{k}={v}" for k, v in variant_fields(a).items()),
                     f"--env.rollout_log={out / 'rollouts.jsonl'}",
                     f"--eval.n_episodes={a.eval_episodes}", "--eval.batch_size=1", "--eval.use_async_envs=false",
                     f"--seed={a.eval_seed}", f"--output_dir={out}"], out.parent / f"{out.name}.log")
@@ -312,7 +329,7 @@ def oracle_stage(root: Path, a) -> dict:
             if found["n"] == a.oracle_episodes:
                 return found
     res = single_frame_oracle_success(a.oracle_episodes, seed=a.eval_seed, episode_length=a.eval_length,
-                                      rollout_log=root / "data" / "oracle_rollouts.jsonl")
+                                      rollout_log=root / "data" / "oracle_rollouts.jsonl", pan_end=pan_end(a))
     out.write_text(json.dumps(res, indent=1))
     if kept is not None:
         kept.parent.mkdir(parents=True, exist_ok=True)
@@ -337,6 +354,10 @@ def row_seed(root: Path, row: str, seed: int, a) -> dict:
                 raise SystemExit(f"{path}: measured with the {result.get('distractor_shape', 'spinner')} as the "
                                  f"distractor, this run asks for the {distractor_shape(a)}: keep each shape's results "
                                  "in its own --out and --results")
+            if result.get("pan_end") != variant_fields(a).get("pan_end"):
+                raise SystemExit(f"{path}: measured on the sweep of amplitude pan_end="
+                                 f"{result.get('pan_end', 'default')}, this run asks for {pan_end(a)}: keep each "
+                                 "amplitude's results in its own --out and --results")
             if (result["steps"], result["batch_size"]) == (a.steps, a.batch_size):
                 if not a.distractor or ANTI in result:
                     return result
@@ -364,6 +385,7 @@ def row_seed(root: Path, row: str, seed: int, a) -> dict:
     result = {"row": row, "seed": seed, "steps": a.steps, "batch_size": a.batch_size, "heldout": heldout,
               "init_from": None if init is None else str(init), **diagnose_summary(diag),
               "eval": ev, "seconds": times}
+    result.update(variant_fields(a))
     if a.distractor:
         result["distractor"] = "correlated"  # training, held-out and eval episodes
         result["distractor_shape"] = distractor_shape(a)
@@ -390,11 +412,11 @@ def prepare_data(root: Path, a) -> None:
         if not (ds / "temporal_flow").is_dir():
             t = time.perf_counter()
             print(record_sweep_dataset(ds, n, seed, overwrite=True, progress=not a.quiet, distractor=distractor,
-                                       distractor_shape=distractor_shape(a)), flush=True)
+                                       distractor_shape=distractor_shape(a), pan_end=pan_end(a)), flush=True)
             print(label_sweep_dataset(ds, num_workers=1, progress=not a.quiet), flush=True)
             print(f"{name}: recorded and labelled in {time.perf_counter() - t:.0f} s", flush=True)
         try:  # the episodes (and the spinner) asked for, not whatever an earlier run of other options left there
-            check_recording(ds, n, seed, distractor, distractor_shape(a))
+            check_recording(ds, n, seed, distractor, distractor_shape(a), pan_end(a))
         except (ValueError, FileNotFoundError) as err:
             raise SystemExit(f"--out {root}: {err}") from None
     proof = root / "data" / "single_frame_bound.json"
@@ -454,6 +476,9 @@ def main(argv=None, description: str | None = None):
     p.add_argument("--distractor-shape", default="spinner", choices=["spinner", "stripes"],
                    help="with --distractor: the spinner, or a band of stripes scrolling with the pan behind the arm "
                         "across the whole view (sim.so101_sweep.DISTRACTOR_SHAPES)")
+    p.add_argument("--pan-end", type=float, default=None,
+                   help="the sweep's amplitude in radians (default: sim.so101_sweep.PAN_END; smaller: the "
+                        "small-motion variant, the robot's motion small in the image beside the distractor's)")
     p.add_argument("--record-only", action="store_true",
                    help="record and label the recordings (and the single-frame proof), and stop")
     p.add_argument("--jobs", type=int, default=1,
@@ -478,6 +503,10 @@ def main(argv=None, description: str | None = None):
     a = p.parse_args(argv)
     if a.distractor_shape != "spinner" and not a.distractor:
         p.error(f"--distractor-shape {a.distractor_shape} is the distractor regime's: add --distractor")
+    try:
+        pan_end(a)
+    except ValueError as err:
+        p.error(f"--pan-end: {err}")
     root = a.out.resolve()
     seeds = a.only_seeds if a.only_seeds is not None else range(a.seeds)
     if a.table:

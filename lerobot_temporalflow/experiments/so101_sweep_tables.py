@@ -148,14 +148,15 @@ def table(root: Path, results: Path | None = None) -> str:
         return "no row-seed has finished yet"
     budgets = {}
     for d, p in found.values():
-        budgets.setdefault((d["steps"], d["batch_size"], bool(d.get("init_from")), d.get("distractor", "")),
-                           []).append(p)
+        budgets.setdefault((d["steps"], d["batch_size"], bool(d.get("init_from")), d.get("distractor", ""),
+                            d.get("pan_end")), []).append(p)
     if len(budgets) > 1:  # one table is one budget: rows trained for different steps are not comparable
         raise ValueError("these results were trained with different budgets; print one --out / --results pair at a "
                          "time: " + "; ".join(f"{s} steps x batch {b}{', fine-tuned' if f else ''}"
-                                              f"{f', distractor {dis}' if dis else ''}: "
+                                              f"{f', distractor {dis}' if dis else ''}"
+                                              f"{f', pan_end {end}' if end is not None else ''}: "
                                               f"{', '.join(str(p) for p in ps[:3])}{' …' if len(ps) > 3 else ''}"
-                                              for (s, b, f, dis), ps in budgets.items()))
+                                              for (s, b, f, dis, end), ps in budgets.items()))
     h = done[0]["heldout"]
     prim, other = primary_split(h), h["other"]
     episodes = len(set(h["per_frame"]["episode"]))
@@ -165,6 +166,8 @@ def table(root: Path, results: Path | None = None) -> str:
         f"{other['frames']} other scored frames"
         + (f" + {h['pre_roll']['frames']} pre-roll frames" if "pre_roll" in h else "")
         + f", {h.get('noise_draws', 1)} noise/time draw(s) per frame, the same for every model."
+        + (f" The small-motion sweep: amplitude ±{done[0]['pan_end']} rad (the default ±0.7)."
+           if done[0].get("pan_end") is not None else "")
         + (" Every row-seed fine-tuned from a trained single-frame checkpoint (--policy.init_from_pi05), "
            f"{len({d['init_from'] for d in done})} in all, e.g. {min(d['init_from'] for d in done)}."
            if done[0].get("init_from") else "")
@@ -325,9 +328,12 @@ def distractor_table(done: list[dict]) -> list[str]:
 
 def precision_table(done: list[dict], oracle: dict | None) -> list[str]:
     """How precisely the eval rollouts' chunks are executed, apart from their direction (replan_directions
-    read over every replan): one line per row, averaged over its seeds, and the single-frame oracle's."""
+    read over every replan): one line per row, averaged over its seeds, and the single-frame oracle's (one table
+    is one amplitude: table refuses a mix)."""
     from lerobot_temporalflow.experiments.so101_sweep_analysis import demo_roughness
-    from lerobot_temporalflow.sim.so101_sweep import END_TOLERANCE
+    from lerobot_temporalflow.sim.so101_sweep import PAN_END, end_tolerance
+
+    amplitude = done[0].get("pan_end") or PAN_END
 
     rows = [(row, [r["eval"]["replans"] for r in done if r["row"] == row
                    and "roughness_rad" in r["eval"].get("replans", {})]) for row in ROWS]
@@ -337,10 +343,10 @@ def precision_table(done: list[dict], oracle: dict | None) -> list[str]:
     if not rows:
         return []
     lines = ["", f"Closed-loop precision (radians of pan over the eval rollouts' chunks, mean over seeds; an end counts "
-                 f"within {END_TOLERANCE}): the chunk's RMS distance to the demonstration at the replans that start at "
+                 f"within {end_tolerance(amplitude):.3g}): the chunk's RMS distance to the demonstration at the replans that start at "
                  f"an end (one way only: one frame is enough) and away from the ends (to the right-way "
                  f"continuation), and the RMS second difference inside each chunk (the demonstration's own: "
-                 f"{demo_roughness():.3f}).", "",
+                 f"{demo_roughness(pan_end=amplitude):.3f}).", "",
              "| row | replans at an end | RMSE at an end | RMSE away from the ends | roughness |", "|---|---|---|---|---|"]
     for row, reps in rows:
         lines.append(f"| {row} | {sum(p['at_end_replans'] for p in reps)} | "

@@ -16,7 +16,8 @@ head camera turns with the pan ("correlated", for training), against it ("antico
 or on its own ("independent"). It is drawn into the rendered scene only, so the robot model, the simulator's robot
 masks and the flow labels never see it, and its angle is a function of the pan and a per-episode draw, so twin frames
 stay equal to the bit (see DISTRACTORS). ``python -m lerobot_temporalflow.sim.so101_sweep motion`` measures its image
-motion against the robot's.
+motion against the robot's. ``pan_end=`` (``--env.pan_end=``, ``--pan-end``) sweeps a smaller amplitude: the same task
+with the robot's motion small in the image, the distractor's kept as it is (distractor_gain).
 
 The env is kinematic: an action is the six joint targets (radians, JOINT_NAMES order, LeRobot's SO-101 action
 layout), and the arm reaches them within one tick up to ``MAX_JOINT_STEP`` per joint, so a pose is exactly the
@@ -73,8 +74,14 @@ PRE_ROLL_STROKES = 1
 PRE_ROLL_FRAMES = PRE_ROLL_STROKES * STROKE_FRAMES  # >= 15, the longest history offset
 TOTAL_STROKES = PRE_ROLL_STROKES + N_STROKES
 PAN_END = 0.7  # radians either side of straight ahead: the arm stays in the front camera's view
-START_PAN = PAN_END if PRE_ROLL_STROKES % 2 else -PAN_END  # so that the scored strokes start at the left end
-END_TOLERANCE = 0.05  # radians: an end counts as reached within this
+# The pre-roll starts at the right end (sign +1), so that the scored strokes start at the left end.
+START_SIDE = 1 if PRE_ROLL_STROKES % 2 else -1
+START_PAN = START_SIDE * PAN_END
+END_TOLERANCE = 0.05  # radians at PAN_END: an end counts as reached within this (scaled with pan_end, end_tolerance)
+# The small-motion variant (issue 32, regime 3): the same sweep with a smaller amplitude (``pan_end=``,
+# ``--env.pan_end=``), so that the robot's motion is small in the image beside a distractor that keeps its own
+# (distractor_gain): what a model that reads "whatever moves" would take instead of the arm.
+PAN_END_MIN = 0.05  # radians: below this the arm's motion is under half a pixel per frame at 128 px
 MAX_JOINT_STEP = 0.25  # radians per tick (the profile's peak is PAN_END * pi / STROKE_FRAMES = 0.11)
 # Per-episode posture of the joints that hold still: uniform in these ranges (radians), JOINT_NAMES[1:] order.
 POSTURE_LOW = np.array([-0.4, -0.4, -0.4, -0.3, 0.0])
@@ -133,6 +140,29 @@ def stripe_offset_m(angle: float) -> float:
     return (-angle / (2 * np.pi)) % 1.0 * STRIPES_PERIOD_M
 
 
+def check_pan_end(pan_end: float) -> float:
+    """The sweep's amplitude (radians either side of straight ahead), in [PAN_END_MIN, PAN_END]: beyond PAN_END the
+    arm leaves the front camera's view; anything else refused."""
+    pan_end = float(pan_end)
+    if not PAN_END_MIN <= pan_end <= PAN_END:
+        raise ValueError(f"pan_end={pan_end!r}: expected radians in [{PAN_END_MIN}, {PAN_END}] (the sweep's amplitude; "
+                         f"the default {PAN_END})")
+    return pan_end
+
+
+def end_tolerance(pan_end: float = PAN_END) -> float:
+    """Radians within which an end counts as reached: END_TOLERANCE at PAN_END, scaled with the amplitude (the same
+    fraction of the stroke)."""
+    return END_TOLERANCE * pan_end / PAN_END
+
+
+def distractor_gain(pan_end: float = PAN_END) -> float:
+    """Radians of spinner per radian of pan at amplitude ``pan_end``: SPINNER_GAIN at PAN_END, scaled so that the
+    distractor turns (the stripes scroll) as far per frame whatever the arm's amplitude (8 frames of a stroke stay
+    < 2.8 rad of it: the sense readable)."""
+    return SPINNER_GAIN * PAN_END / pan_end
+
+
 def check_distractor_shape(shape: str) -> str:
     """The distractor's shape, one of DISTRACTOR_SHAPES; anything else refused."""
     if shape not in DISTRACTOR_SHAPES:
@@ -140,22 +170,24 @@ def check_distractor_shape(shape: str) -> str:
     return shape
 
 
-def spinner_steps(distractor: str | None, phase: int, pan: float, t: int = 0, own_phase: float = 0.0) -> int:
+def spinner_steps(distractor: str | None, phase: int, pan: float, t: int = 0, own_phase: float = 0.0,
+                  pan_end: float = PAN_END) -> int:
     """The spinner's angle in SPINNER_STEPS units (0 .. SPINNER_STEPS - 1) at pan angle ``pan`` (frame ``t`` for the
-    independent one) of an episode whose draw is ``phase`` (theta0 in steps) and ``own_phase`` (frames)."""
-    unit = 2 * np.pi / SPINNER_STEPS
+    independent one) of an episode whose draw is ``phase`` (theta0 in steps) and ``own_phase`` (frames), for the
+    sweep of amplitude ``pan_end`` (distractor_gain)."""
+    unit, gain = 2 * np.pi / SPINNER_STEPS, distractor_gain(pan_end)
     if distractor == "independent":
-        own = -PAN_END * np.cos(2 * np.pi * (t + own_phase) / SPINNER_OWN_PERIOD)
-        return int((phase + int(np.round(SPINNER_GAIN * own / unit))) % SPINNER_STEPS)
+        own = -pan_end * np.cos(2 * np.pi * (t + own_phase) / SPINNER_OWN_PERIOD)
+        return int((phase + int(np.round(gain * own / unit))) % SPINNER_STEPS)
     sign = {"correlated": 1, "anticorrelated": -1}[distractor]
-    return int((phase + sign * int(np.round(SPINNER_GAIN * pan / unit))) % SPINNER_STEPS)
+    return int((phase + sign * int(np.round(gain * pan / unit))) % SPINNER_STEPS)
 
 
 # ----------------------------------------------------------------------------------------------- the script
-def pan_profile(stroke_frames: int = STROKE_FRAMES) -> np.ndarray:
-    """(stroke_frames + 1,) pan angles of one left-to-right stroke: a cosine from -PAN_END to +PAN_END. The
+def pan_profile(stroke_frames: int = STROKE_FRAMES, pan_end: float = PAN_END) -> np.ndarray:
+    """(stroke_frames + 1,) pan angles of one left-to-right stroke: a cosine from -pan_end to +pan_end. The
     right-to-left stroke passes the same values in reverse, so twin poses are equal to the bit."""
-    return -PAN_END * np.cos(np.pi * np.arange(stroke_frames + 1) / stroke_frames)
+    return -pan_end * np.cos(np.pi * np.arange(stroke_frames + 1) / stroke_frames)
 
 
 def pose_index(t: int, stroke_frames: int = STROKE_FRAMES) -> tuple[int, int, int]:
@@ -166,10 +198,10 @@ def pose_index(t: int, stroke_frames: int = STROKE_FRAMES) -> tuple[int, int, in
 
 
 def scripted_joints(posture: np.ndarray, n_strokes: int = TOTAL_STROKES,
-                    stroke_frames: int = STROKE_FRAMES) -> np.ndarray:
-    """(n_strokes * stroke_frames + 1, 6) joint positions of a whole demonstration: frame t's pose, the last row the
-    final pose. The action of frame t is row t + 1."""
-    profile = pan_profile(stroke_frames)
+                    stroke_frames: int = STROKE_FRAMES, pan_end: float = PAN_END) -> np.ndarray:
+    """(n_strokes * stroke_frames + 1, 6) joint positions of a whole demonstration of amplitude ``pan_end``: frame
+    t's pose, the last row the final pose. The action of frame t is row t + 1."""
+    profile = pan_profile(stroke_frames, pan_end)
     rows = []
     for t in range(n_strokes * stroke_frames + 1):
         _, k, _ = pose_index(t, stroke_frames)
@@ -185,7 +217,7 @@ class SO101SweepEnv(gym.Env):
 
     def __init__(self, observation_height: int = IMAGE_SIZE, observation_width: int = IMAGE_SIZE,
                  render_mode: str = "rgb_array", rollout_log: str | None = None, distractor: str | None = None,
-                 distractor_shape: str = "spinner"):
+                 distractor_shape: str = "spinner", pan_end: float = PAN_END):
         import mujoco
 
         from lerobot_temporalflow.sim.so101_env import render_twin_model
@@ -212,6 +244,7 @@ class SO101SweepEnv(gym.Env):
         self.ends_reached = 0
         self.distractor = check_distractor(distractor)
         self.distractor_shape = check_distractor_shape(distractor_shape)
+        self.pan_end = check_pan_end(pan_end)
         self.spinner_phase, self.spinner_own_phase, self.t = 0, 0.0, 0
         self._spinner_frame = self._camera_axes()
         # rollout_log: a JSON-lines file each finished episode is appended to (per step: the pan before the step, the
@@ -230,14 +263,15 @@ class SO101SweepEnv(gym.Env):
         self.spinner_own_phase = float(self.np_random.uniform(0, SPINNER_OWN_PERIOD))
         if options and "spinner_phase" in options:
             self.spinner_phase = int(options["spinner_phase"]) % SPINNER_STEPS
-        self.q = np.concatenate([[START_PAN], self.posture])
+        self.q = np.concatenate([[START_SIDE * self.pan_end], self.posture])
         self.ends_reached = 0
         self.t = 0
         self._flush_trace()
         if self.rollout_log is not None:
             self._trace = {"seed": None if seed is None else int(seed), "posture": self.posture.tolist(), "pan": [],
                            "target_pan": [], "next_end": [], "success": False, "distractor": self.distractor or "",
-                           "distractor_shape": self.distractor_shape, "spinner_phase": self.spinner_phase}
+                           "distractor_shape": self.distractor_shape, "spinner_phase": self.spinner_phase,
+                           "pan_end": self.pan_end}
         return self._observation(), {"is_success": False, "ends_reached": 0}
 
     def _flush_trace(self):
@@ -259,7 +293,7 @@ class SO101SweepEnv(gym.Env):
                                                                                     MAX_JOINT_STEP))
         self.q = np.clip(reached, self.joint_low.astype(np.float64), self.joint_high.astype(np.float64))
         self.t += 1
-        if abs(self.q[0] - self.next_end()) <= END_TOLERANCE:
+        if abs(self.q[0] - self.next_end()) <= end_tolerance(self.pan_end):
             self.ends_reached += 1
         success = self.ends_reached >= TOTAL_STROKES
         if self._trace is not None:
@@ -269,7 +303,12 @@ class SO101SweepEnv(gym.Env):
 
     def next_end(self) -> float:
         """The end the pan must reach next: the one opposite the start first, then alternating."""
-        return -START_PAN if self.ends_reached % 2 == 0 else START_PAN
+        start = START_SIDE * self.pan_end
+        return -start if self.ends_reached % 2 == 0 else start
+
+    def demonstration(self) -> np.ndarray:
+        """(T + 1, 6) the scripted joints of the episode reset() drew (its posture, this env's amplitude)."""
+        return scripted_joints(self.posture, pan_end=self.pan_end)
 
     def _observation(self) -> dict:
         return {"pixels": {CAMERA: self.render()}, "agent_pos": self.q.astype(np.float32)}
@@ -303,7 +342,8 @@ class SO101SweepEnv(gym.Env):
 
     def spinner_angle(self) -> float:
         """The spinner's angle (radians, counter-clockwise as the camera sees it) in the current frame."""
-        k = spinner_steps(self.distractor, self.spinner_phase, float(self.q[0]), self.t, self.spinner_own_phase)
+        k = spinner_steps(self.distractor, self.spinner_phase, float(self.q[0]), self.t, self.spinner_own_phase,
+                          self.pan_end)
         return 2 * np.pi * k / SPINNER_STEPS
 
     def spinner_points(self, angle: float, n: int = 24) -> np.ndarray:
@@ -396,11 +436,15 @@ class SO101SweepEnvConfig(SO101FrontCameraEnvConfig):
     distractor: str = ""
     # its shape (DISTRACTOR_SHAPES): "spinner" or "stripes"
     distractor_shape: str = "spinner"
+    # the sweep's amplitude, radians either side of straight ahead (PAN_END_MIN .. PAN_END): smaller for the
+    # small-motion variant; it must be the recording's (RECORDING_META's pan_end)
+    pan_end: float = PAN_END
 
     def validate(self) -> None:
         super().validate()
         check_distractor(self.distractor)
         check_distractor_shape(self.distractor_shape)
+        check_pan_end(self.pan_end)
         if self.episode_length < TOTAL_STROKES * STROKE_FRAMES:
             raise ValueError(f"episode_length={self.episode_length}: the sweep needs {TOTAL_STROKES * STROKE_FRAMES} "
                              "steps at the demonstrations' speed")
@@ -412,6 +456,8 @@ class SO101SweepEnvConfig(SO101FrontCameraEnvConfig):
         if self.distractor:
             kwargs["distractor"] = self.distractor
             kwargs["distractor_shape"] = self.distractor_shape
+        if self.pan_end != PAN_END:
+            kwargs["pan_end"] = self.pan_end
         return kwargs
 
 
@@ -466,7 +512,7 @@ def distractor_displacement(env: SO101SweepEnv, before: float, after: float, n: 
 
 
 def image_motion(seed: int = 0, distractor: str = "correlated", image_size: int = IMAGE_SIZE,
-                 distractor_shape: str = "spinner") -> dict:
+                 distractor_shape: str = "spinner", pan_end: float = PAN_END) -> dict:
     """How far the robot and the distractor move in the head camera, frame to frame, along the demonstration of
     reset(seed), in pixels of the recording's size (per frame pair t -> t + 1, averaged over the episode):
 
@@ -479,10 +525,11 @@ def image_motion(seed: int = 0, distractor: str = "correlated", image_size: int 
       sign of the pan's velocity: +1 throughout when correlated, -1 when anticorrelated (0 where the pan rests);
     - ``image_sense``: per frame pair the sign of the distractor's mean horizontal image motion times the robot's
       (moving links): for the stripes +1 throughout when correlated (they scroll the way the arm moves)."""
-    env = SO101SweepEnv(image_size, image_size, distractor=distractor, distractor_shape=distractor_shape)
+    env = SO101SweepEnv(image_size, image_size, distractor=distractor, distractor_shape=distractor_shape,
+                        pan_end=pan_end)
     try:
         env.reset(seed=int(seed))
-        joints = scripted_joints(env.posture)
+        joints = env.demonstration()
         robot, robot_all, p90, spin, sense, image_sense = [], [], [], [], [], []
         prev = None
         for t in range(len(joints)):
@@ -506,10 +553,11 @@ def image_motion(seed: int = 0, distractor: str = "correlated", image_size: int 
             "robot_p90_px_per_frame": float(np.mean(p90)), "spinner_px_per_frame": float(np.mean(spin)),
             "ratio": float(np.mean(spin) / np.mean(robot)), "spinner_sense": sense, "image_sense": image_sense,
             "image_size": image_size, "distractor": distractor, "distractor_shape": distractor_shape,
-            "gain": SPINNER_GAIN}
+            "pan_end": env.pan_end, "gain": distractor_gain(env.pan_end)}
 
 
-def distractor_picture(out_png, seed: int = 0, t: int = 30, distractor_shape: str = "spinner") -> Path:
+def distractor_picture(out_png, seed: int = 0, t: int = 30, distractor_shape: str = "spinner",
+                       pan_end: float = PAN_END) -> Path:
     """The head camera's frames t-15, t-8 and t of the demonstration of reset(seed), the distractor correlated (top)
     and anticorrelated (bottom): the arm moves the same way in both, the spinner's hand (the stripes) opposite ways."""
     import matplotlib
@@ -519,10 +567,10 @@ def distractor_picture(out_png, seed: int = 0, t: int = 30, distractor_shape: st
 
     fig, axes = plt.subplots(2, 3, figsize=(9, 6.4))
     for r, distractor in enumerate(("correlated", "anticorrelated")):
-        env = SO101SweepEnv(distractor=distractor, distractor_shape=distractor_shape)
+        env = SO101SweepEnv(distractor=distractor, distractor_shape=distractor_shape, pan_end=pan_end)
         try:
             env.reset(seed=int(seed))
-            joints = scripted_joints(env.posture)
+            joints = env.demonstration()
             for c, dt in enumerate((15, 8, 0)):
                 env.q, env.t = joints[t - dt].copy(), t - dt
                 axes[r, c].imshow(env.render(), interpolation="nearest")
@@ -533,8 +581,8 @@ def distractor_picture(out_png, seed: int = 0, t: int = 30, distractor_shape: st
                 axes[r, c].axis("off")
         finally:
             env.close()
-    fig.suptitle(f"SO-101 sweep with the {distractor_shape} ({IMAGE_SIZE} px head camera, gain {SPINNER_GAIN} rad per rad of "
-                 "pan)", fontsize=10)
+    fig.suptitle(f"SO-101 sweep of amplitude {pan_end} rad with the {distractor_shape} ({IMAGE_SIZE} px head camera, "
+                 f"gain {distractor_gain(pan_end):.2f} rad per rad of pan)", fontsize=10)
     fig.tight_layout()
     out_png = Path(out_png)
     out_png.parent.mkdir(parents=True, exist_ok=True)
@@ -574,7 +622,7 @@ class SweepRecording:
 def scripted_episode(env: SO101SweepEnv, seed: int) -> list[dict]:
     """The demonstration from reset(seed): frames of (observation before the action, action, extras)."""
     obs, _ = env.reset(seed=int(seed))
-    joints = scripted_joints(env.posture)
+    joints = env.demonstration()
     directions_at = {}  # pose index -> directions it is passed in (the ambiguity flag)
     for t in range(len(joints) - 1):
         _, k, direction = pose_index(t)
@@ -603,13 +651,15 @@ def scripted_episode(env: SO101SweepEnv, seed: int) -> list[dict]:
 
 def record_sweep_dataset(root, num_episodes: int, seed: int = 0, *, image_size: int = IMAGE_SIZE,
                          overwrite: bool = False, progress: bool = True,
-                         distractor: str | None = None, distractor_shape: str = "spinner") -> SweepRecording:
+                         distractor: str | None = None, distractor_shape: str = "spinner",
+                         pan_end: float = PAN_END) -> SweepRecording:
     """Record ``num_episodes`` scripted sweeps into a new LeRobotDataset v3 at ``root`` (written to a sibling temp
     dir and renamed: ``root`` is absent or complete). Episode i resets with the i-th draw of
     ``np.random.default_rng(seed)``; the embodiment for this image size and the simulator's robot masks (for
     lerobot-temporalflow-check) travel with the data. ``distractor``: the spinner's setting (DISTRACTORS; None for
-    none) and ``distractor_shape`` (DISTRACTOR_SHAPES), kept in RECORDING_META; the joint trajectories, the labels' inputs and the robot masks of a seed are the
-    same whatever it is."""
+    none) and ``distractor_shape`` (DISTRACTOR_SHAPES), kept in RECORDING_META; the joint trajectories, the labels'
+    inputs and the robot masks of a seed are the same whatever it is. ``pan_end``: the sweep's amplitude
+    (check_pan_end), kept there too."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm.auto import tqdm
 
@@ -621,6 +671,7 @@ def record_sweep_dataset(root, num_episodes: int, seed: int = 0, *, image_size: 
 
     distractor = check_distractor(distractor)
     distractor_shape = check_distractor_shape(distractor_shape)
+    pan_end = check_pan_end(pan_end)
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
     root = Path(root).expanduser().resolve()
@@ -628,7 +679,8 @@ def record_sweep_dataset(root, num_episodes: int, seed: int = 0, *, image_size: 
     t0 = time.perf_counter()
     frames_total = ambiguous = 0
     with atomic_directory(root, overwrite) as tmp:
-        env = SO101SweepEnv(image_size, image_size, distractor=distractor, distractor_shape=distractor_shape)
+        env = SO101SweepEnv(image_size, image_size, distractor=distractor, distractor_shape=distractor_shape,
+                            pan_end=pan_end)
         segment = RobotSegmenter(reference_scene_model(), image_size)
         try:
             ds = LeRobotDataset.create(repo_id=f"local/{root.name}", fps=FPS, root=tmp, robot_type="so101",
@@ -652,8 +704,8 @@ def record_sweep_dataset(root, num_episodes: int, seed: int = 0, *, image_size: 
         meta = {"report": asdict(report),
                 "env": {"gym_id": GYM_ID, "env_type": ENV_TYPE, "fps": FPS, "image_size": image_size, "task": TASK,
                         "stroke_frames": STROKE_FRAMES, "n_strokes": N_STROKES, "pre_roll_strokes": PRE_ROLL_STROKES,
-                        "pan_end": PAN_END, "distractor": distractor or "",
-                        **({"distractor_shape": distractor_shape, **distractor_geometry(distractor_shape)}
+                        "pan_end": pan_end, "distractor": distractor or "",
+                        **({"distractor_shape": distractor_shape, **distractor_geometry(distractor_shape, pan_end)}
                            if distractor else {})},
                 "calibration": {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in calib.items()},
                 "joint_names": list(JOINT_NAMES)}
@@ -662,9 +714,9 @@ def record_sweep_dataset(root, num_episodes: int, seed: int = 0, *, image_size: 
     return report
 
 
-def distractor_geometry(shape: str) -> dict:
+def distractor_geometry(shape: str, pan_end: float = PAN_END) -> dict:
     """The distractor's constants a recording keeps (RECORDING_META's env section)."""
-    spinner = {"gain": SPINNER_GAIN, "steps": SPINNER_STEPS, "center_m": SPINNER_CENTER_M,
+    spinner = {"gain": distractor_gain(pan_end), "steps": SPINNER_STEPS, "center_m": SPINNER_CENTER_M,
                "radius_m": SPINNER_RADIUS_M, "hand": SPINNER_HAND}
     if shape == "spinner":
         return {"spinner": spinner}
@@ -679,10 +731,10 @@ def episode_seeds(num_episodes: int, seed: int) -> list[int]:
 
 
 def check_recording(root, num_episodes: int, seed: int, distractor: str | None = None,
-                    distractor_shape: str = "spinner") -> None:
+                    distractor_shape: str = "spinner", pan_end: float = PAN_END) -> None:
     """Refuse a recording at ``root`` that is not record_sweep_dataset(num_episodes, seed, distractor=distractor,
-    distractor_shape=distractor_shape) (an experiment asked for other episodes, or another distractor, than the ones
-    on disk), naming both."""
+    distractor_shape=distractor_shape, pan_end=pan_end) (an experiment asked for other episodes, another distractor
+    or another amplitude than the ones on disk), naming both."""
     meta_path = Path(root) / RECORDING_META
     if not meta_path.is_file():
         raise FileNotFoundError(f"{meta_path}: not a sweep recording (no {RECORDING_META})")
@@ -696,6 +748,10 @@ def check_recording(root, num_episodes: int, seed: int, distractor: str | None =
         if held_shape != shape:
             raise ValueError(f"{meta_path}: the recording's distractor shape is {held_shape!r}, expected {shape!r}; "
                              "record it again elsewhere or ask for what it holds")
+    held_end = float(meta["env"].get("pan_end", PAN_END))
+    if held_end != check_pan_end(pan_end):
+        raise ValueError(f"{meta_path}: the recording's sweep amplitude is pan_end={held_end}, expected {pan_end}; "
+                         "record it again elsewhere or ask for what it holds")
     found = meta["report"]["episode_seeds"]
     if found != episode_seeds(num_episodes, seed):
         raise ValueError(f"{meta_path}: the recording holds {len(found)} episodes (first reset seeds {found[:2]}), "
@@ -734,19 +790,22 @@ def main(argv=None):
     pic.add_argument("--seed", type=int, default=0)
     for sp in (r, m, pic):
         sp.add_argument("--distractor-shape", default="spinner", choices=list(DISTRACTOR_SHAPES))
+        sp.add_argument("--pan-end", type=float, default=PAN_END,
+                        help=f"the sweep's amplitude in radians ({PAN_END_MIN} .. {PAN_END}; default %(default)s)")
     r.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     if a.cmd == "record":
         rep = record_sweep_dataset(a.root, a.num_episodes, a.seed, image_size=a.image_size, overwrite=a.overwrite,
                                    progress=not a.no_progress, distractor=a.distractor or None,
-                                   distractor_shape=a.distractor_shape)
+                                   distractor_shape=a.distractor_shape, pan_end=a.pan_end)
         print(rep)
         if a.label:
             print(label_sweep_dataset(a.root))
     elif a.cmd == "picture":
-        print(distractor_picture(a.out, a.seed, distractor_shape=a.distractor_shape))
+        print(distractor_picture(a.out, a.seed, distractor_shape=a.distractor_shape, pan_end=a.pan_end))
     else:
-        runs = [image_motion(s, a.distractor, distractor_shape=a.distractor_shape) for s in episode_seeds(a.seeds, 0)]
+        runs = [image_motion(s, a.distractor, distractor_shape=a.distractor_shape, pan_end=a.pan_end)
+                for s in episode_seeds(a.seeds, 0)]
         keys = ("robot_px_per_frame", "robot_all_px_per_frame", "robot_p90_px_per_frame", "spinner_px_per_frame",
                 "ratio")
         print(json.dumps({"episodes": len(runs), **{k: float(np.mean([r[k] for r in runs])) for k in keys},
