@@ -73,10 +73,11 @@ def primary_per_episode(per_frame_values, per_frame: dict) -> tuple[float, float
 
 
 # Row pairs the table compares frame by frame: the flow term's effect (lambda against 0, the same initialisation per
-# seed, since lambda changes no parameter) and the flow-supervised queries against raw history.
+# seed, since lambda changes no parameter) and the queries, with and without the flow term, against raw history (the
+# paper's ablation: multi-frame history, two queries without flow, with flow).
 COMPARISONS = (("queries_l1", "pi05"), ("queries_l0", "pi05"), ("queries_l1", "queries_l0"),
-               ("queries_l10", "queries_l0"), ("queries_l1", "multi_frame"), ("queries_l1_ema", "pi05_ema"),
-               ("queries_l1_ema", "queries_l1"))
+               ("queries_l10", "queries_l0"), ("queries_l1", "multi_frame"), ("queries_l0", "multi_frame"),
+               ("queries_l1_ema", "pi05_ema"), ("queries_l1_ema", "queries_l1"))
 
 
 def paired_difference(results_a: list[dict], results_b: list[dict]) -> dict | None:
