@@ -560,7 +560,11 @@ def test_table_prints_the_paired_comparison_and_refuses_to_mix_budgets(tmp_path)
                             ("queries_l0", 1, base)]:
         (kept / f"{row}_seed{seed}.json").write_text(json.dumps(_kept(row, seed, loss.tolist())))
     (kept / "queries_l10_seed1.json").write_text(json.dumps(_kept("queries_l10", 1, (base + 0.02).tolist())))
+    (kept / "multi_frame_seed0.json").write_text(json.dumps(_kept("multi_frame", 0, (base + 0.05).tolist())))
     text = tables.table(tmp_path / "out", kept)
+    # raw history against the queries, with and without the flow term (the paper's ablation)
+    assert "| queries_l1 − multi_frame | 1 | – | 0: -0.0600 ± 0.0000 |" in text
+    assert "| queries_l0 − multi_frame | 1 | – | 0: -0.0500 ± 0.0000 |" in text
     line = next(x for x in text.splitlines() if x.startswith("| queries_l1 − queries_l0 |"))
     assert line.startswith("| queries_l1 − queries_l0 | 2 | -0.0200 ± 0.1271 | 0: -0.0100 ± 0.0000 / "
                            "1: -0.0300 ± 0.0000 |")
@@ -591,7 +595,12 @@ def test_table_prints_the_paired_comparison_and_refuses_to_mix_budgets(tmp_path)
     with pytest.raises(ValueError, match="different budgets") as refused:
         tables.table(tmp_path / "out", kept)
     assert f"6000 steps x batch 4: {local / 'done.json'}" in str(refused.value)
-    assert f"2000 steps x batch 4: {kept / 'queries_l0_seed0.json'}" in str(refused.value)
+    assert f"2000 steps x batch 4: {kept / 'multi_frame_seed0.json'}" in str(refused.value)
+    # nor one of two sweep amplitudes (the small-motion variant's results beside the default's)
+    (local / "done.json").write_text(json.dumps({**_kept("pi05", 0, base.tolist()), "pan_end": 0.2}))
+    with pytest.raises(ValueError, match="different budgets") as refused:
+        tables.table(tmp_path / "out", kept)
+    assert f"2000 steps x batch 4, pan_end 0.2: {local / 'done.json'}" in str(refused.value)
 
 
 def test_training_seconds_adds_every_attempt_of_a_resumed_training(tmp_path):
