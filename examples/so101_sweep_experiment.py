@@ -29,7 +29,8 @@ single-frame row cannot (the single-frame distribution is the same in both: so10
 --distractor-shape stripes puts a stronger mover there instead: a band of stripes behind the arm across the whole
 view, scrolling the way the arm moves in the image (so101_sweep.DISTRACTOR_SHAPES). --pan-end 0.2 sweeps a
 smaller amplitude (0.7 rad by default): the robot's motion small in the image beside the distractor's, which keeps
-its own (so101_sweep.distractor_gain).
+its own (so101_sweep.distractor_gain). --hide-robot is that regime's positive control: the robot is not drawn, so
+the distractor is the only motion in the image, and a history row that beats the bound there reads it.
 
 Each row-seed writes its stages under OUT/runs/<row>/seed<k>/ and skips what exists; a killed training resumes from
 its last checkpoint (`lerobot-train --resume=true`, a checkpoint every --save-every steps), so the whole table

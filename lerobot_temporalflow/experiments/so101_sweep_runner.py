@@ -154,11 +154,12 @@ def pan_end(a) -> float:
 
 
 def variant_fields(a) -> dict:
-    """What a result keeps of the experiment's task variant beyond the distractor: the amplitude where it is not the
-    default (results measured before the small-motion variant have none: the default)."""
+    """What a result keeps of the experiment's task variant beyond the distractor, where it is not the default (results
+    measured before these variants have none): the amplitude (--pan-end), the robot not drawn (--hide-robot)."""
     from lerobot_temporalflow.sim.so101_sweep import PAN_END
 
-    return {} if pan_end(a) == PAN_END else {"pan_end": pan_end(a)}
+    return {**({} if pan_end(a) == PAN_END else {"pan_end": pan_end(a)}),
+            **({"hide_robot": True} if getattr(a, "hide_robot", False) else {})}
 
 
 def recordings(a) -> list[tuple[str, int, int, str | None]]:
@@ -183,7 +184,8 @@ def eval_stage(run: Path, ckpt: Path, a, out: Path | None = None, policy_overrid
                     "--env.type=so101_sweep", f"--env.episode_length={a.eval_length}",
                     *(["--env.distractor=correlated", f"--env.distractor_shape={distractor_shape(a)}"]
                       if getattr(a, "distractor", False) else []),
-                    *(f"--env.{k}={v}" for k, v in variant_fields(a).items()),
+                    *(f"--env.{k}={str(v).lower() if isinstance(v, bool) else v}"
+                      for k, v in variant_fields(a).items()),
                     f"--env.rollout_log={out / 'rollouts.jsonl'}",
                     f"--eval.n_episodes={a.eval_episodes}", "--eval.batch_size=1", "--eval.use_async_envs=false",
                     f"--seed={a.eval_seed}", f"--output_dir={out}"], out.parent / f"{out.name}.log")
@@ -358,6 +360,10 @@ def row_seed(root: Path, row: str, seed: int, a) -> dict:
                 raise SystemExit(f"{path}: measured on the sweep of amplitude pan_end="
                                  f"{result.get('pan_end', 'default')}, this run asks for {pan_end(a)}: keep each "
                                  "amplitude's results in its own --out and --results")
+            if bool(result.get("hide_robot")) != bool(getattr(a, "hide_robot", False)):
+                raise SystemExit(f"{path}: measured with the robot {'hidden' if result.get('hide_robot') else 'drawn'}"
+                                 f", this run asks for it {'hidden' if getattr(a, 'hide_robot', False) else 'drawn'}"
+                                 " (--hide-robot): keep each variant's results in its own --out and --results")
             if (result["steps"], result["batch_size"]) == (a.steps, a.batch_size):
                 if not a.distractor or ANTI in result:
                     return result
@@ -412,11 +418,12 @@ def prepare_data(root: Path, a) -> None:
         if not (ds / "temporal_flow").is_dir():
             t = time.perf_counter()
             print(record_sweep_dataset(ds, n, seed, overwrite=True, progress=not a.quiet, distractor=distractor,
-                                       distractor_shape=distractor_shape(a), pan_end=pan_end(a)), flush=True)
+                                       distractor_shape=distractor_shape(a), pan_end=pan_end(a),
+                                       hide_robot=getattr(a, "hide_robot", False)), flush=True)
             print(label_sweep_dataset(ds, num_workers=1, progress=not a.quiet), flush=True)
             print(f"{name}: recorded and labelled in {time.perf_counter() - t:.0f} s", flush=True)
         try:  # the episodes (and the spinner) asked for, not whatever an earlier run of other options left there
-            check_recording(ds, n, seed, distractor, distractor_shape(a), pan_end(a))
+            check_recording(ds, n, seed, distractor, distractor_shape(a), pan_end(a), getattr(a, "hide_robot", False))
         except (ValueError, FileNotFoundError) as err:
             raise SystemExit(f"--out {root}: {err}") from None
     proof = root / "data" / "single_frame_bound.json"
@@ -479,6 +486,9 @@ def main(argv=None, description: str | None = None):
     p.add_argument("--pan-end", type=float, default=None,
                    help="the sweep's amplitude in radians (default: sim.so101_sweep.PAN_END; smaller: the "
                         "small-motion variant, the robot's motion small in the image beside the distractor's)")
+    p.add_argument("--hide-robot", action="store_true",
+                   help="the positive control of the distractor regime: the robot not drawn, the distractor the only "
+                        "motion in the image (with --distractor)")
     p.add_argument("--record-only", action="store_true",
                    help="record and label the recordings (and the single-frame proof), and stop")
     p.add_argument("--jobs", type=int, default=1,
@@ -503,6 +513,8 @@ def main(argv=None, description: str | None = None):
     a = p.parse_args(argv)
     if a.distractor_shape != "spinner" and not a.distractor:
         p.error(f"--distractor-shape {a.distractor_shape} is the distractor regime's: add --distractor")
+    if a.hide_robot and not a.distractor:
+        p.error("--hide-robot is the distractor regime's positive control: add --distractor")
     try:
         pan_end(a)
     except ValueError as err:

@@ -150,14 +150,15 @@ def table(root: Path, results: Path | None = None) -> str:
     budgets = {}
     for d, p in found.values():
         budgets.setdefault((d["steps"], d["batch_size"], bool(d.get("init_from")), d.get("distractor", ""),
-                            d.get("pan_end")), []).append(p)
+                            d.get("pan_end"), bool(d.get("hide_robot"))), []).append(p)
     if len(budgets) > 1:  # one table is one budget: rows trained for different steps are not comparable
         raise ValueError("these results were trained with different budgets; print one --out / --results pair at a "
                          "time: " + "; ".join(f"{s} steps x batch {b}{', fine-tuned' if f else ''}"
                                               f"{f', distractor {dis}' if dis else ''}"
-                                              f"{f', pan_end {end}' if end is not None else ''}: "
+                                              f"{f', pan_end {end}' if end is not None else ''}"
+                                              f"{', robot hidden' if hidden else ''}: "
                                               f"{', '.join(str(p) for p in ps[:3])}{' …' if len(ps) > 3 else ''}"
-                                              for (s, b, f, dis, end), ps in budgets.items()))
+                                              for (s, b, f, dis, end, hidden), ps in budgets.items()))
     h = done[0]["heldout"]
     prim, other = primary_split(h), h["other"]
     episodes = len(set(h["per_frame"]["episode"]))
@@ -169,6 +170,8 @@ def table(root: Path, results: Path | None = None) -> str:
         + f", {h.get('noise_draws', 1)} noise/time draw(s) per frame, the same for every model."
         + (f" The small-motion sweep: amplitude ±{done[0]['pan_end']} rad (the default ±0.7)."
            if done[0].get("pan_end") is not None else "")
+        + (" The robot is not drawn (the positive control: the distractor is the only motion in the image)."
+           if done[0].get("hide_robot") else "")
         + (" Every row-seed fine-tuned from a trained single-frame checkpoint (--policy.init_from_pi05), "
            f"{len({d['init_from'] for d in done})} in all, e.g. {min(d['init_from'] for d in done)}."
            if done[0].get("init_from") else "")

@@ -82,6 +82,10 @@ END_TOLERANCE = 0.05  # radians at PAN_END: an end counts as reached within this
 # ``--env.pan_end=``), so that the robot's motion is small in the image beside a distractor that keeps its own
 # (distractor_gain): what a model that reads "whatever moves" would take instead of the arm.
 PAN_END_MIN = 0.05  # radians: below this the arm's motion is under half a pixel per frame at 128 px
+# The positive control of that regime (``hide_robot=``, ``--env.hide_robot=true``): the robot's meshes are not drawn,
+# so the distractor is the only motion in the image (the state still gives the pose). A history model that beats the
+# single-frame bound there reads the distractor: it shows the model can read it, and that the flipped test episodes
+# catch a model that does.
 MAX_JOINT_STEP = 0.25  # radians per tick (the profile's peak is PAN_END * pi / STROKE_FRAMES = 0.11)
 # Per-episode posture of the joints that hold still: uniform in these ranges (radians), JOINT_NAMES[1:] order.
 POSTURE_LOW = np.array([-0.4, -0.4, -0.4, -0.3, 0.0])
@@ -217,7 +221,7 @@ class SO101SweepEnv(gym.Env):
 
     def __init__(self, observation_height: int = IMAGE_SIZE, observation_width: int = IMAGE_SIZE,
                  render_mode: str = "rgb_array", rollout_log: str | None = None, distractor: str | None = None,
-                 distractor_shape: str = "spinner", pan_end: float = PAN_END):
+                 distractor_shape: str = "spinner", pan_end: float = PAN_END, hide_robot: bool = False):
         import mujoco
 
         from lerobot_temporalflow.sim.so101_env import render_twin_model
@@ -245,6 +249,12 @@ class SO101SweepEnv(gym.Env):
         self.distractor = check_distractor(distractor)
         self.distractor_shape = check_distractor_shape(distractor_shape)
         self.pan_end = check_pan_end(pan_end)
+        self.hide_robot = bool(hide_robot)
+        self._scene_option = mujoco.MjvOption()
+        if self.hide_robot:  # the robot's visual meshes (so101_env.ROBOT_VISUAL_GROUP) not drawn
+            from lerobot_temporalflow.sim.so101_env import ROBOT_VISUAL_GROUP
+
+            self._scene_option.geomgroup[ROBOT_VISUAL_GROUP] = 0
         self.spinner_phase, self.spinner_own_phase, self.t = 0, 0.0, 0
         self._spinner_frame = self._camera_axes()
         # rollout_log: a JSON-lines file each finished episode is appended to (per step: the pan before the step, the
@@ -322,7 +332,7 @@ class SO101SweepEnv(gym.Env):
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_comPos(self.model, self.data)  # the block light targets the block's subtree com
         mujoco.mj_camlight(self.model, self.data)
-        self._renderer.update_scene(self.data, camera=CAMERA)
+        self._renderer.update_scene(self.data, camera=CAMERA, scene_option=self._scene_option)
         self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False  # as so101_env's twin render
         if self.distractor is not None:
             draw = self._add_spinner if self.distractor_shape == "spinner" else self._add_stripes
@@ -439,6 +449,8 @@ class SO101SweepEnvConfig(SO101FrontCameraEnvConfig):
     # the sweep's amplitude, radians either side of straight ahead (PAN_END_MIN .. PAN_END): smaller for the
     # small-motion variant; it must be the recording's (RECORDING_META's pan_end)
     pan_end: float = PAN_END
+    # the positive control: the robot not drawn (the distractor the only motion in the image)
+    hide_robot: bool = False
 
     def validate(self) -> None:
         super().validate()
@@ -458,6 +470,8 @@ class SO101SweepEnvConfig(SO101FrontCameraEnvConfig):
             kwargs["distractor_shape"] = self.distractor_shape
         if self.pan_end != PAN_END:
             kwargs["pan_end"] = self.pan_end
+        if self.hide_robot:
+            kwargs["hide_robot"] = True
         return kwargs
 
 
@@ -557,7 +571,7 @@ def image_motion(seed: int = 0, distractor: str = "correlated", image_size: int 
 
 
 def distractor_picture(out_png, seed: int = 0, t: int = 30, distractor_shape: str = "spinner",
-                       pan_end: float = PAN_END) -> Path:
+                       pan_end: float = PAN_END, hide_robot: bool = False) -> Path:
     """The head camera's frames t-15, t-8 and t of the demonstration of reset(seed), the distractor correlated (top)
     and anticorrelated (bottom): the arm moves the same way in both, the spinner's hand (the stripes) opposite ways."""
     import matplotlib
@@ -567,7 +581,8 @@ def distractor_picture(out_png, seed: int = 0, t: int = 30, distractor_shape: st
 
     fig, axes = plt.subplots(2, 3, figsize=(9, 6.4))
     for r, distractor in enumerate(("correlated", "anticorrelated")):
-        env = SO101SweepEnv(distractor=distractor, distractor_shape=distractor_shape, pan_end=pan_end)
+        env = SO101SweepEnv(distractor=distractor, distractor_shape=distractor_shape, pan_end=pan_end,
+                            hide_robot=hide_robot)
         try:
             env.reset(seed=int(seed))
             joints = env.demonstration()
@@ -652,14 +667,15 @@ def scripted_episode(env: SO101SweepEnv, seed: int) -> list[dict]:
 def record_sweep_dataset(root, num_episodes: int, seed: int = 0, *, image_size: int = IMAGE_SIZE,
                          overwrite: bool = False, progress: bool = True,
                          distractor: str | None = None, distractor_shape: str = "spinner",
-                         pan_end: float = PAN_END) -> SweepRecording:
+                         pan_end: float = PAN_END, hide_robot: bool = False) -> SweepRecording:
     """Record ``num_episodes`` scripted sweeps into a new LeRobotDataset v3 at ``root`` (written to a sibling temp
     dir and renamed: ``root`` is absent or complete). Episode i resets with the i-th draw of
     ``np.random.default_rng(seed)``; the embodiment for this image size and the simulator's robot masks (for
     lerobot-temporalflow-check) travel with the data. ``distractor``: the spinner's setting (DISTRACTORS; None for
     none) and ``distractor_shape`` (DISTRACTOR_SHAPES), kept in RECORDING_META; the joint trajectories, the labels'
     inputs and the robot masks of a seed are the same whatever it is. ``pan_end``: the sweep's amplitude
-    (check_pan_end), kept there too."""
+    (check_pan_end), kept there too, as is ``hide_robot`` (the robot not drawn; its masks and labels are the
+    same)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm.auto import tqdm
 
@@ -680,7 +696,7 @@ def record_sweep_dataset(root, num_episodes: int, seed: int = 0, *, image_size: 
     frames_total = ambiguous = 0
     with atomic_directory(root, overwrite) as tmp:
         env = SO101SweepEnv(image_size, image_size, distractor=distractor, distractor_shape=distractor_shape,
-                            pan_end=pan_end)
+                            pan_end=pan_end, hide_robot=hide_robot)
         segment = RobotSegmenter(reference_scene_model(), image_size)
         try:
             ds = LeRobotDataset.create(repo_id=f"local/{root.name}", fps=FPS, root=tmp, robot_type="so101",
@@ -704,7 +720,8 @@ def record_sweep_dataset(root, num_episodes: int, seed: int = 0, *, image_size: 
         meta = {"report": asdict(report),
                 "env": {"gym_id": GYM_ID, "env_type": ENV_TYPE, "fps": FPS, "image_size": image_size, "task": TASK,
                         "stroke_frames": STROKE_FRAMES, "n_strokes": N_STROKES, "pre_roll_strokes": PRE_ROLL_STROKES,
-                        "pan_end": pan_end, "distractor": distractor or "",
+                        "pan_end": pan_end, **({"hide_robot": True} if hide_robot else {}),
+                        "distractor": distractor or "",
                         **({"distractor_shape": distractor_shape, **distractor_geometry(distractor_shape, pan_end)}
                            if distractor else {})},
                 "calibration": {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in calib.items()},
@@ -731,7 +748,7 @@ def episode_seeds(num_episodes: int, seed: int) -> list[int]:
 
 
 def check_recording(root, num_episodes: int, seed: int, distractor: str | None = None,
-                    distractor_shape: str = "spinner", pan_end: float = PAN_END) -> None:
+                    distractor_shape: str = "spinner", pan_end: float = PAN_END, hide_robot: bool = False) -> None:
     """Refuse a recording at ``root`` that is not record_sweep_dataset(num_episodes, seed, distractor=distractor,
     distractor_shape=distractor_shape, pan_end=pan_end) (an experiment asked for other episodes, another distractor
     or another amplitude than the ones on disk), naming both."""
@@ -752,6 +769,11 @@ def check_recording(root, num_episodes: int, seed: int, distractor: str | None =
     if held_end != check_pan_end(pan_end):
         raise ValueError(f"{meta_path}: the recording's sweep amplitude is pan_end={held_end}, expected {pan_end}; "
                          "record it again elsewhere or ask for what it holds")
+    held_hidden = bool(meta["env"].get("hide_robot", False))
+    if held_hidden != bool(hide_robot):
+        raise ValueError(f"{meta_path}: the recording's robot is {'hidden' if held_hidden else 'drawn'}, expected "
+                         f"{'hidden' if hide_robot else 'drawn'} (hide_robot); record it again elsewhere or ask for "
+                         "what it holds")
     found = meta["report"]["episode_seeds"]
     if found != episode_seeds(num_episodes, seed):
         raise ValueError(f"{meta_path}: the recording holds {len(found)} episodes (first reset seeds {found[:2]}), "
@@ -788,6 +810,8 @@ def main(argv=None):
                                          "anticorrelated")
     pic.add_argument("--out", required=True, type=Path)
     pic.add_argument("--seed", type=int, default=0)
+    for sp in (r, pic):
+        sp.add_argument("--hide-robot", action="store_true", help="do not draw the robot (the positive control)")
     for sp in (r, m, pic):
         sp.add_argument("--distractor-shape", default="spinner", choices=list(DISTRACTOR_SHAPES))
         sp.add_argument("--pan-end", type=float, default=PAN_END,
@@ -797,12 +821,13 @@ def main(argv=None):
     if a.cmd == "record":
         rep = record_sweep_dataset(a.root, a.num_episodes, a.seed, image_size=a.image_size, overwrite=a.overwrite,
                                    progress=not a.no_progress, distractor=a.distractor or None,
-                                   distractor_shape=a.distractor_shape, pan_end=a.pan_end)
+                                   distractor_shape=a.distractor_shape, pan_end=a.pan_end, hide_robot=a.hide_robot)
         print(rep)
         if a.label:
             print(label_sweep_dataset(a.root))
     elif a.cmd == "picture":
-        print(distractor_picture(a.out, a.seed, distractor_shape=a.distractor_shape, pan_end=a.pan_end))
+        print(distractor_picture(a.out, a.seed, distractor_shape=a.distractor_shape, pan_end=a.pan_end,
+                                 hide_robot=a.hide_robot))
     else:
         runs = [image_motion(s, a.distractor, distractor_shape=a.distractor_shape, pan_end=a.pan_end)
                 for s in episode_seeds(a.seeds, 0)]

@@ -2,7 +2,8 @@
 robot's motion is small in the head camera while the distractor keeps its own (distractor_gain). The demonstration
 is the default one scaled, still succeeds and keeps its bitwise twins; the stripes move as many pixels as at the
 default amplitude while the arm moves fewer; the amplitude travels with the recording, the env config, the rollout
-logs and the runner's results, and every mismatch or bad value is refused naming both sides."""
+logs and the runner's results, and every mismatch or bad value is refused naming both sides. The positive control
+(``hide_robot``) draws no robot, so the distractor is the only motion left in the image."""
 
 import argparse
 import json
@@ -137,3 +138,62 @@ def test_a_recording_keeps_its_amplitude_and_results_of_another_are_refused(tmp_
     with pytest.raises(SystemExit, match=r"amplitude pan_end=default, this run asks for 0.2"):
         runner.row_seed(tmp_path / "out", "queries_l0", 0, argparse.Namespace(**{**vars(a), "pan_end": SMALL}))
     assert runner.row_seed(tmp_path / "out", "queries_l0", 0, a)["steps"] == 10  # the same amplitude: kept
+
+
+def test_the_positive_control_draws_no_robot_and_keeps_the_distractor(tmp_path):
+    """hide_robot: the image no longer depends on the arm's pose (without a distractor two poses render the same
+    bytes, with the robot drawn they do not), the stripes still move, and the setting travels with the recording,
+    the env config and the runner, each mismatch refused."""
+    from dataclasses import dataclass
+
+    import draccus
+    from lerobot.envs.configs import EnvConfig
+
+    def frames(**kw):
+        env = SO101SweepEnv(pan_end=SMALL, **kw)
+        try:
+            env.reset(seed=SEED)
+            joints = env.demonstration()
+            out = []
+            for t in (24, 28):
+                env.q, env.t = joints[t].copy(), t
+                out.append(env.render())
+            return out
+        finally:
+            env.close()
+
+    drawn, hidden = frames(), frames(hide_robot=True)
+    assert not np.array_equal(*drawn) and np.array_equal(*hidden)  # the arm moved; hidden, nothing did
+    assert (np.any(drawn[0] != hidden[0], -1)).sum() > 300  # the robot's pixels, gone
+    striped = frames(hide_robot=True, distractor="correlated", distractor_shape="stripes")
+    moved = np.any(striped[0] != striped[1], -1)
+    assert moved.sum() > 200 and not moved[64:].any()  # only the band (the upper part of the view) moves
+
+    root = tmp_path / "hidden"
+    so101_sweep.record_sweep_dataset(root, 1, 7, progress=False, pan_end=SMALL, hide_robot=True)
+    assert json.loads((root / so101_sweep.RECORDING_META).read_text())["env"]["hide_robot"] is True
+    so101_sweep.check_recording(root, 1, 7, pan_end=SMALL, hide_robot=True)
+    with pytest.raises(ValueError, match=r"the recording's robot is hidden, expected drawn \(hide_robot\)"):
+        so101_sweep.check_recording(root, 1, 7, pan_end=SMALL)
+
+    @dataclass
+    class EvalArgs:  # the `env` field of lerobot-eval's EvalPipelineConfig
+        env: EnvConfig
+
+    cfg = draccus.parse(config_class=EvalArgs, args=["--env.type=so101_sweep", "--env.hide_robot=true"]).env
+    assert cfg.gym_kwargs["hide_robot"] is True
+    a = argparse.Namespace(distractor=True, distractor_shape="stripes", pan_end=SMALL, hide_robot=True)
+    assert runner.variant_fields(a) == {"pan_end": SMALL, "hide_robot": True}
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    (kept / "queries_l0_seed0.json").write_text(json.dumps({"row": "queries_l0", "seed": 0, "steps": 10,
+                                                             "batch_size": 4, "pan_end": SMALL,
+                                                             "distractor_shape": "stripes"}))
+    with pytest.raises(SystemExit, match=r"measured with the robot drawn, this run asks for it hidden"):
+        runner.row_seed(tmp_path / "out", "queries_l0", 0,
+                        argparse.Namespace(**vars(a), results=str(kept), steps=10, batch_size=4))
+    res = subprocess.run([sys.executable, str(REPO / "examples" / "so101_sweep_experiment.py"),
+                          f"--out={tmp_path / 'exp'}", "--hide-robot", "--record-only", "--results="],
+                         env=_env(), capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert res.returncode == 2 and "--hide-robot is the distractor regime's positive control: add --distractor" \
+        in res.stderr, res.stderr[-3000:]
