@@ -356,13 +356,14 @@ def row_seed(root: Path, row: str, seed: int, a) -> dict:
                 raise SystemExit(f"{path}: measured with the {result.get('distractor_shape', 'spinner')} as the "
                                  f"distractor, this run asks for the {distractor_shape(a)}: keep each shape's results "
                                  "in its own --out and --results")
-            if result.get("pan_end") != variant_fields(a).get("pan_end"):
+            variant = variant_fields(a)
+            if result.get("pan_end") != variant.get("pan_end"):
                 raise SystemExit(f"{path}: measured on the sweep of amplitude pan_end="
                                  f"{result.get('pan_end', 'default')}, this run asks for {pan_end(a)}: keep each "
                                  "amplitude's results in its own --out and --results")
-            if bool(result.get("hide_robot")) != bool(getattr(a, "hide_robot", False)):
+            if result.get("hide_robot", False) != variant.get("hide_robot", False):
                 raise SystemExit(f"{path}: measured with the robot {'hidden' if result.get('hide_robot') else 'drawn'}"
-                                 f", this run asks for it {'hidden' if getattr(a, 'hide_robot', False) else 'drawn'}"
+                                 f", this run asks for it {'hidden' if variant.get('hide_robot') else 'drawn'}"
                                  " (--hide-robot): keep each variant's results in its own --out and --results")
             if (result["steps"], result["batch_size"]) == (a.steps, a.batch_size):
                 if not a.distractor or ANTI in result:

@@ -76,7 +76,6 @@ TOTAL_STROKES = PRE_ROLL_STROKES + N_STROKES
 PAN_END = 0.7  # radians either side of straight ahead: the arm stays in the front camera's view
 # The pre-roll starts at the right end (sign +1), so that the scored strokes start at the left end.
 START_SIDE = 1 if PRE_ROLL_STROKES % 2 else -1
-START_PAN = START_SIDE * PAN_END
 END_TOLERANCE = 0.05  # radians at PAN_END: an end counts as reached within this (scaled with pan_end, end_tolerance)
 # The small-motion variant (issue 32, regime 3): the same sweep with a smaller amplitude (``pan_end=``,
 # ``--env.pan_end=``), so that the robot's motion is small in the image beside a distractor that keeps its own
@@ -273,7 +272,7 @@ class SO101SweepEnv(gym.Env):
         self.spinner_own_phase = float(self.np_random.uniform(0, SPINNER_OWN_PERIOD))
         if options and "spinner_phase" in options:
             self.spinner_phase = int(options["spinner_phase"]) % SPINNER_STEPS
-        self.q = np.concatenate([[START_SIDE * self.pan_end], self.posture])
+        self.q = np.concatenate([[self.start_pan], self.posture])
         self.ends_reached = 0
         self.t = 0
         self._flush_trace()
@@ -311,10 +310,14 @@ class SO101SweepEnv(gym.Env):
         return self._observation(), float(success), success, False, {"is_success": success,
                                                                        "ends_reached": self.ends_reached}
 
+    @property
+    def start_pan(self) -> float:
+        """The pan an episode starts at: the pre-roll's end (START_SIDE) of this env's amplitude."""
+        return START_SIDE * self.pan_end
+
     def next_end(self) -> float:
         """The end the pan must reach next: the one opposite the start first, then alternating."""
-        start = START_SIDE * self.pan_end
-        return -start if self.ends_reached % 2 == 0 else start
+        return -self.start_pan if self.ends_reached % 2 == 0 else self.start_pan
 
     def demonstration(self) -> np.ndarray:
         """(T + 1, 6) the scripted joints of the episode reset() drew (its posture, this env's amplitude)."""
@@ -750,8 +753,8 @@ def episode_seeds(num_episodes: int, seed: int) -> list[int]:
 def check_recording(root, num_episodes: int, seed: int, distractor: str | None = None,
                     distractor_shape: str = "spinner", pan_end: float = PAN_END, hide_robot: bool = False) -> None:
     """Refuse a recording at ``root`` that is not record_sweep_dataset(num_episodes, seed, distractor=distractor,
-    distractor_shape=distractor_shape, pan_end=pan_end) (an experiment asked for other episodes, another distractor
-    or another amplitude than the ones on disk), naming both."""
+    distractor_shape=distractor_shape, pan_end=pan_end, hide_robot=hide_robot) (an experiment asked for other
+    episodes, another distractor, amplitude or robot visibility than the ones on disk), naming both."""
     meta_path = Path(root) / RECORDING_META
     if not meta_path.is_file():
         raise FileNotFoundError(f"{meta_path}: not a sweep recording (no {RECORDING_META})")
