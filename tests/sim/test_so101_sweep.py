@@ -29,6 +29,7 @@ from lerobot_temporalflow.sim.so101_sweep import (  # noqa: E402
     pose_index,
     scripted_joints,
 )
+from tests.sim.env_flags import parse_env_flags  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -176,17 +177,9 @@ def test_bound_is_what_the_best_single_frame_policy_reaches_and_the_phase_reache
 
 
 def test_lerobot_make_env_builds_the_sweep_from_its_env_type():
-    from dataclasses import dataclass
-
-    import draccus
-    from lerobot.envs.configs import EnvConfig
     from lerobot.envs.factory import make_env
 
-    @dataclass
-    class EvalArgs:  # the `env` field of lerobot-eval's EvalPipelineConfig
-        env: EnvConfig
-
-    cfg = draccus.parse(config_class=EvalArgs, args=["--env.type=so101_sweep", "--env.episode_length=110"]).env
+    cfg = parse_env_flags(["--env.type=so101_sweep", "--env.episode_length=110"])
     assert cfg.gym_id == so101_sweep.GYM_ID and cfg.episode_length == 110
     vec = next(iter(next(iter(make_env(cfg, n_envs=1).values())).values()))  # {suite: {task id: vector env}}
     try:
@@ -199,7 +192,7 @@ def test_lerobot_make_env_builds_the_sweep_from_its_env_type():
     finally:
         vec.close()
     with pytest.raises(Exception) as err:  # draccus wraps the config's ValueError
-        draccus.parse(config_class=EvalArgs, args=["--env.type=so101_sweep", "--env.episode_length=10"])
+        parse_env_flags(["--env.type=so101_sweep", "--env.episode_length=10"])
     assert "episode_length=10: the sweep needs 100 steps" in str(err.value.__cause__)
     # `--robot.type=sim` declares the recording's state / action names (lerobot-rollout compares them), not
     # LeRobot's state_<i>; the pick-place env keeps its own

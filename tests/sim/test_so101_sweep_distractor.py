@@ -25,6 +25,7 @@ from lerobot_temporalflow.sim.so101_sweep import (  # noqa: E402
     scripted_joints,
     spinner_steps,
 )
+from tests.sim.env_flags import parse_env_flags  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 SEED = so101_sweep.episode_seeds(1, 7)[0]
@@ -230,10 +231,6 @@ def _masks_file(root):
 
 
 def test_unknown_distractors_are_refused_and_lerobot_eval_can_run_anticorrelated(tmp_path):
-    from dataclasses import dataclass
-
-    import draccus
-    from lerobot.envs.configs import EnvConfig
     from lerobot.envs.factory import make_env
 
     message = "distractor='sideways': expected '' (none) or one of 'correlated', 'anticorrelated', 'independent'"
@@ -250,26 +247,20 @@ def test_unknown_distractors_are_refused_and_lerobot_eval_can_run_anticorrelated
         so101_sweep.record_sweep_dataset(tmp_path / "x", 1, distractor="correlated", distractor_shape="blob")
     assert not (tmp_path / "x").exists()
 
-    @dataclass
-    class EvalArgs:  # the `env` field of lerobot-eval's EvalPipelineConfig
-        env: EnvConfig
-
     with pytest.raises(Exception) as err:  # draccus wraps the config's ValueError
-        draccus.parse(config_class=EvalArgs, args=["--env.type=so101_sweep", "--env.distractor=sideways"])
+        parse_env_flags(["--env.type=so101_sweep", "--env.distractor=sideways"])
     assert message in str(err.value.__cause__)
     with pytest.raises(Exception) as err:
-        draccus.parse(config_class=EvalArgs, args=["--env.type=so101_sweep", "--env.distractor=correlated",
-                                                   "--env.distractor_shape=blob"])
+        parse_env_flags(["--env.type=so101_sweep", "--env.distractor=correlated", "--env.distractor_shape=blob"])
     assert shape_message in str(err.value.__cause__)
-    cfg = draccus.parse(config_class=EvalArgs, args=["--env.type=so101_sweep", "--env.distractor=correlated",
-                                                     "--env.distractor_shape=stripes"]).env
+    cfg = parse_env_flags(["--env.type=so101_sweep", "--env.distractor=correlated", "--env.distractor_shape=stripes"])
     assert cfg.gym_kwargs["distractor_shape"] == "stripes"
     res = subprocess.run([sys.executable, "-m", "lerobot_temporalflow.sim.so101_sweep", "record",
                           f"--root={tmp_path / 'y'}", "--num-episodes=1", "--distractor=sideways"], env=_env(),
                          capture_output=True, text=True, timeout=120, cwd="/")
     assert res.returncode != 0 and "invalid choice: 'sideways'" in res.stderr
 
-    cfg = draccus.parse(config_class=EvalArgs, args=["--env.type=so101_sweep", "--env.distractor=anticorrelated"]).env
+    cfg = parse_env_flags(["--env.type=so101_sweep", "--env.distractor=anticorrelated"])
     assert cfg.gym_kwargs["distractor"] == "anticorrelated"
     vec = next(iter(next(iter(make_env(cfg, n_envs=1).values())).values()))
     try:
