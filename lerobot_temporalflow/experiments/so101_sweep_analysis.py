@@ -49,9 +49,12 @@ from lerobot_temporalflow.sim.so101_sweep import (
 
 
 # ----------------------------------------------------------------------------------------------- the bound
-def observation_key(image: np.ndarray, state: np.ndarray) -> bytes:
-    """Exact identity of what a single-frame policy sees: the image and the state, byte for byte."""
-    return hashlib.sha1(np.ascontiguousarray(image).tobytes() + np.ascontiguousarray(state).tobytes()).digest()
+def observation_key(images: np.ndarray | list[np.ndarray], state: np.ndarray) -> bytes:
+    """Exact identity of what a single-frame policy sees: its camera images (one, or a list in the dataset's camera
+    order) and the state, byte for byte."""
+    images = [images] if isinstance(images, np.ndarray) else list(images)
+    return hashlib.sha1(b"".join(np.ascontiguousarray(im).tobytes() for im in images)
+                        + np.ascontiguousarray(state).tobytes()).digest()
 
 
 def twin_groups(keys: list[bytes], include: np.ndarray | None = None) -> list[np.ndarray]:
@@ -173,7 +176,10 @@ def observation_keys(root, ds=None) -> list[bytes]:
         if found.get("video_backend") == backend and len(found.get("keys", ())) == len(ds):
             return [bytes.fromhex(k) for k in found["keys"]]
     states = np.asarray(ds.hf_dataset.with_format("numpy")["observation.state"])
-    keys = [observation_key(np.asarray(ds[i][CAMERA_KEY]), states[i]) for i in range(len(ds))]
+    cameras = list(ds.meta.camera_keys)  # CAMERA_KEY, and the robot-free history view where recorded
+    if CAMERA_KEY not in cameras:
+        raise ValueError(f"{root}: no {CAMERA_KEY} among the recording's cameras {cameras}")
+    keys = [observation_key([np.asarray(ds[i][c]) for c in cameras], states[i]) for i in range(len(ds))]
     tmp = cache.with_name(cache.name + ".tmp")
     tmp.write_text(json.dumps({"video_backend": backend, "keys": [k.hex() for k in keys]}))
     os.replace(tmp, cache)

@@ -67,6 +67,10 @@ def train_stage(run: Path, train_root: Path, row: str, seed: int, a) -> Path:
                  f"--save_freq={min(a.save_every, a.steps)}"]
         if lam is not None:
             extra.append(f"--policy.flow_loss_weight={lam}")
+        if getattr(a, "robot_free_history", False) and mode != "none":
+            from lerobot_temporalflow.sim.so101_sweep import ROBOT_FREE_CAMERA_KEY
+
+            extra.append(f"--policy.history_camera={ROBOT_FREE_CAMERA_KEY}")  # the labels are that view's too
         if row in EMA_ROWS:
             extra.append("--ema.type=warmup")
         init = init_checkpoint(a, seed)
@@ -155,11 +159,23 @@ def pan_end(a) -> float:
 
 def variant_fields(a) -> dict:
     """What a result keeps of the experiment's task variant beyond the distractor, where it is not the default (results
-    measured before these variants have none): the amplitude (--pan-end), the robot not drawn (--hide-robot)."""
+    measured before these variants have none): the amplitude (--pan-end), the robot not drawn (--hide-robot), the
+    history read from the head camera without the robot (--robot-free-history). The eval stage passes each on as
+    ``--env.<key>=``."""
     from lerobot_temporalflow.sim.so101_sweep import PAN_END
 
     return {**({} if pan_end(a) == PAN_END else {"pan_end": pan_end(a)}),
-            **({"hide_robot": True} if getattr(a, "hide_robot", False) else {})}
+            **{key: True for key in ("hide_robot", "robot_free_history") if getattr(a, key, False)}}
+
+
+# What a kept result must share with the run (variant_fields' keys; absent: the default): key -> (the runner's flag,
+# how a value reads in the message refusing a mix)
+VARIANT_CHECKS = {
+    "pan_end": ("--pan-end", lambda v: f"amplitude pan_end={'default' if v is None else v}"),
+    "hide_robot": ("--hide-robot", lambda v: f"the robot {'hidden' if v else 'drawn'}"),
+    "robot_free_history": ("--robot-free-history",
+                           lambda v: "the history from the robot-free view" if v else "the history from the head camera"),
+}
 
 
 def recordings(a) -> list[tuple[str, int, int, str | None]]:
@@ -357,14 +373,11 @@ def row_seed(root: Path, row: str, seed: int, a) -> dict:
                                  f"distractor, this run asks for the {distractor_shape(a)}: keep each shape's results "
                                  "in its own --out and --results")
             variant = variant_fields(a)
-            if result.get("pan_end") != variant.get("pan_end"):
-                raise SystemExit(f"{path}: measured on the sweep of amplitude pan_end="
-                                 f"{result.get('pan_end', 'default')}, this run asks for {pan_end(a)}: keep each "
-                                 "amplitude's results in its own --out and --results")
-            if result.get("hide_robot", False) != variant.get("hide_robot", False):
-                raise SystemExit(f"{path}: measured with the robot {'hidden' if result.get('hide_robot') else 'drawn'}"
-                                 f", this run asks for it {'hidden' if variant.get('hide_robot') else 'drawn'}"
-                                 " (--hide-robot): keep each variant's results in its own --out and --results")
+            for key, (flag, reads) in VARIANT_CHECKS.items():
+                if result.get(key) != variant.get(key):
+                    raise SystemExit(f"{path}: measured with {reads(result.get(key))}, this run asks for "
+                                     f"{reads(variant.get(key))} ({flag}): keep each variant's results in its own "
+                                     "--out and --results")
             if (result["steps"], result["batch_size"]) == (a.steps, a.batch_size):
                 if not a.distractor or ANTI in result:
                     return result
@@ -420,11 +433,13 @@ def prepare_data(root: Path, a) -> None:
             t = time.perf_counter()
             print(record_sweep_dataset(ds, n, seed, overwrite=True, progress=not a.quiet, distractor=distractor,
                                        distractor_shape=distractor_shape(a), pan_end=pan_end(a),
-                                       hide_robot=getattr(a, "hide_robot", False)), flush=True)
+                                       hide_robot=getattr(a, "hide_robot", False),
+                                       robot_free_history=getattr(a, "robot_free_history", False)), flush=True)
             print(label_sweep_dataset(ds, num_workers=1, progress=not a.quiet), flush=True)
             print(f"{name}: recorded and labelled in {time.perf_counter() - t:.0f} s", flush=True)
         try:  # the episodes (and the spinner) asked for, not whatever an earlier run of other options left there
-            check_recording(ds, n, seed, distractor, distractor_shape(a), pan_end(a), getattr(a, "hide_robot", False))
+            check_recording(ds, n, seed, distractor, distractor_shape(a), pan_end(a), getattr(a, "hide_robot", False),
+                            getattr(a, "robot_free_history", False))
         except (ValueError, FileNotFoundError) as err:
             raise SystemExit(f"--out {root}: {err}") from None
     proof = root / "data" / "single_frame_bound.json"
@@ -490,6 +505,10 @@ def main(argv=None, description: str | None = None):
     p.add_argument("--hide-robot", action="store_true",
                    help="the positive control of the distractor regime: the robot not drawn, the distractor the only "
                         "motion in the image (with --distractor)")
+    p.add_argument("--robot-free-history", action="store_true",
+                   help="the positive control with the robot in view (with --distractor): the head camera recorded "
+                        "again without the robot, and the history rows read their history from that view "
+                        "(--policy.history_camera); the current frame still shows the arm")
     p.add_argument("--record-only", action="store_true",
                    help="record and label the recordings (and the single-frame proof), and stop")
     p.add_argument("--jobs", type=int, default=1,
@@ -514,8 +533,11 @@ def main(argv=None, description: str | None = None):
     a = p.parse_args(argv)
     if a.distractor_shape != "spinner" and not a.distractor:
         p.error(f"--distractor-shape {a.distractor_shape} is the distractor regime's: add --distractor")
-    if a.hide_robot and not a.distractor:
-        p.error("--hide-robot is the distractor regime's positive control: add --distractor")
+    for flag, on in (("--hide-robot", a.hide_robot), ("--robot-free-history", a.robot_free_history)):
+        if on and not a.distractor:
+            p.error(f"{flag} is a positive control of the distractor regime: add --distractor")
+    if a.hide_robot and a.robot_free_history:
+        p.error("--hide-robot and --robot-free-history are two positive controls: ask for one")
     try:
         pan_end(a)
     except ValueError as err:

@@ -150,15 +150,17 @@ def table(root: Path, results: Path | None = None) -> str:
     budgets = {}
     for d, p in found.values():
         budgets.setdefault((d["steps"], d["batch_size"], bool(d.get("init_from")), d.get("distractor", ""),
-                            d.get("pan_end"), bool(d.get("hide_robot"))), []).append(p)
+                            d.get("pan_end"), bool(d.get("hide_robot")), bool(d.get("robot_free_history"))),
+                           []).append(p)
     if len(budgets) > 1:  # one table is one budget: rows trained for different steps are not comparable
         raise ValueError("these results were trained with different budgets; print one --out / --results pair at a "
                          "time: " + "; ".join(f"{s} steps x batch {b}{', fine-tuned' if f else ''}"
                                               f"{f', distractor {dis}' if dis else ''}"
                                               f"{f', pan_end {end}' if end is not None else ''}"
-                                              f"{', robot hidden' if hidden else ''}: "
+                                              f"{', robot hidden' if hidden else ''}"
+                                              f"{', history from the robot-free view' if free else ''}: "
                                               f"{', '.join(str(p) for p in ps[:3])}{' …' if len(ps) > 3 else ''}"
-                                              for (s, b, f, dis, end, hidden), ps in budgets.items()))
+                                              for (s, b, f, dis, end, hidden, free), ps in budgets.items()))
     h = done[0]["heldout"]
     prim, other = primary_split(h), h["other"]
     episodes = len(set(h["per_frame"]["episode"]))
@@ -172,6 +174,9 @@ def table(root: Path, results: Path | None = None) -> str:
            if done[0].get("pan_end") is not None else "")
         + (" The robot is not drawn (the positive control: the distractor is the only motion in the image)."
            if done[0].get("hide_robot") else "")
+        + (" The history rows read their history from the head camera without the robot (the positive control with "
+           "the robot in view: the current frame shows the arm, the history only the distractor's motion)."
+           if done[0].get("robot_free_history") else "")
         + (" Every row-seed fine-tuned from a trained single-frame checkpoint (--policy.init_from_pi05), "
            f"{len({d['init_from'] for d in done})} in all, e.g. {min(d['init_from'] for d in done)}."
            if done[0].get("init_from") else "")

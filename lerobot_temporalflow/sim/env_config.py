@@ -44,7 +44,7 @@ class SimEnvConfig(EnvConfig):
        - its own defaults of ``task`` (GYM_ID after the namespace), ``fps`` (the env's control rate, which
          eval_hooks checks against the policy's history rate) and ``episode_length``;
        - its own options as fields, handed to the env by ``env_kwargs()`` and checked by ``validate()`` (raise
-         ValueError naming the field); ``camera_shapes()`` where an option sizes the cameras.
+         ValueError naming the field); ``camera_shapes()`` where an option sizes the cameras or gives only some of CAMERAS.
     The base provides ``features`` / ``features_map`` (``action``, ``agent_pos`` -> ``observation.state``,
     ``pixels/<camera>`` -> ``observation.images.<camera>``, so recordings need no rename map), ``gym_id``,
     ``package_name`` and ``gym_kwargs`` (``env_kwargs()`` plus ``max_episode_steps=episode_length``). It owns
@@ -78,15 +78,15 @@ class SimEnvConfig(EnvConfig):
         # a field's comment for its help, and EnvConfig's (lerobot-eval fills them from a descriptor) is not so here.
         self.features.update(self._declared_features())
         self.features_map.update({ACTION: ACTION, "agent_pos": OBS_STATE,
-                                  **{f"pixels/{name}": f"{OBS_IMAGES}.{name}" for name in self.CAMERAS}})
+                                  **{f"pixels/{name}": f"{OBS_IMAGES}.{name}" for name in self.camera_shapes()}})
 
     def _declared_features(self) -> dict[str, PolicyFeature]:
-        shapes = {**self.CAMERAS, **self.camera_shapes()}
+        shapes = self.camera_shapes()  # the cameras these options give, each at its size
         return {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(self.ACTION_DIM,)),
             "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(self.STATE_DIM,)),
             **{f"pixels/{name}": PolicyFeature(type=FeatureType.VISUAL, shape=(*shapes[name], 3))
-               for name in self.CAMERAS},
+               for name in shapes},
         }
 
     # ---------------------------------------------------------------------------------------- what adapters override
@@ -94,7 +94,7 @@ class SimEnvConfig(EnvConfig):
         """Check the adapter's own options (ValueError naming the field); nothing by default."""
 
     def camera_shapes(self) -> dict[str, tuple[int, int]]:
-        """(H, W) of each camera's ``pixels/<camera>`` for these options; CAMERAS by default."""
+        """(H, W) of each camera's ``pixels/<camera>`` these options give (a subset of CAMERAS); CAMERAS by default."""
         return dict(self.CAMERAS)
 
     def env_kwargs(self) -> dict:

@@ -17,7 +17,9 @@ or on its own ("independent"). It is drawn into the rendered scene only, so the 
 masks and the flow labels never see it, and its angle is a function of the pan and a per-episode draw, so twin frames
 stay equal to the bit (see DISTRACTORS). ``python -m lerobot_temporalflow.sim.so101_sweep motion`` measures its image
 motion against the robot's. ``pan_end=`` (``--env.pan_end=``, ``--pan-end``) sweeps a smaller amplitude: the same task
-with the robot's motion small in the image, the distractor's kept as it is (distractor_gain).
+with the robot's motion small in the image, the distractor's kept as it is (distractor_gain). Two positive controls
+of the distractor: ``hide_robot=`` (the robot not drawn) and ``robot_free_history=`` (the head camera recorded
+again without the robot, ROBOT_FREE_CAMERA_KEY, the view the policy's history reads).
 
 The env is kinematic: an action is the six joint targets (radians, JOINT_NAMES order, LeRobot's SO-101 action
 layout), and the arm reaches them within one tick up to ``MAX_JOINT_STEP`` per joint, so a pose is exactly the
@@ -85,6 +87,13 @@ PAN_END_MIN = 0.05  # radians: below this the arm's motion is under half a pixel
 # so the distractor is the only motion in the image (the state still gives the pose). A history model that beats the
 # single-frame bound there reads the distractor: it shows the model can read it, and that the flipped test episodes
 # catch a model that does.
+# The positive control with the robot in view (``robot_free_history=``, ``--env.robot_free_history=true``): the
+# head camera twice, as it is (CAMERA) and with the robot's meshes not drawn (ROBOT_FREE_CAMERA), and the policy's
+# history read from the second (``--policy.history_camera=`` ROBOT_FREE_CAMERA_KEY). pi0.5's prefix still sees the
+# arm in the current frame (the pose from the image, as in every other row), while the history frames hold the
+# distractor's motion alone: a history row that beats the single-frame bound there reads the distractor's motion.
+ROBOT_FREE_CAMERA = f"{CAMERA}_no_robot"
+ROBOT_FREE_CAMERA_KEY = f"observation.images.{ROBOT_FREE_CAMERA}"
 MAX_JOINT_STEP = 0.25  # radians per tick (the profile's peak is PAN_END * pi / STROKE_FRAMES = 0.11)
 # Per-episode posture of the joints that hold still: uniform in these ranges (radians), JOINT_NAMES[1:] order.
 POSTURE_LOW = np.array([-0.4, -0.4, -0.4, -0.3, 0.0])
@@ -134,6 +143,14 @@ def check_distractor(distractor: str | None) -> str | None:
     if distractor not in DISTRACTORS:
         raise ValueError(f"distractor={distractor!r}: expected '' (none) or one of {', '.join(map(repr, DISTRACTORS))}")
     return distractor
+
+
+def check_robot_views(hide_robot: bool, robot_free_history: bool) -> None:
+    """The two positive controls exclude each other: hide_robot takes the robot out of the only camera,
+    robot_free_history adds a second view without it (ROBOT_FREE_CAMERA) for the history."""
+    if hide_robot and robot_free_history:
+        raise ValueError("hide_robot=True and robot_free_history=True: expected one of the two positive controls "
+                         "(the robot not drawn at all, or drawn in the current frame and absent from the history view)")
 
 
 def stripe_offset_m(angle: float) -> float:
@@ -220,7 +237,8 @@ class SO101SweepEnv(gym.Env):
 
     def __init__(self, observation_height: int = IMAGE_SIZE, observation_width: int = IMAGE_SIZE,
                  render_mode: str = "rgb_array", rollout_log: str | None = None, distractor: str | None = None,
-                 distractor_shape: str = "spinner", pan_end: float = PAN_END, hide_robot: bool = False):
+                 distractor_shape: str = "spinner", pan_end: float = PAN_END, hide_robot: bool = False,
+                 robot_free_history: bool = False):
         import mujoco
 
         from lerobot_temporalflow.sim.so101_env import render_twin_model
@@ -236,9 +254,11 @@ class SO101SweepEnv(gym.Env):
         self.joint_low = np.array([self.model.joint(j).range[0] for j in JOINT_NAMES], dtype=np.float32)
         self.joint_high = np.array([self.model.joint(j).range[1] for j in JOINT_NAMES], dtype=np.float32)
         self.task = self.task_description = TASK  # lerobot-eval's add_envs_task reads these
+        self.hide_robot, self.robot_free_history = bool(hide_robot), bool(robot_free_history)
+        check_robot_views(self.hide_robot, self.robot_free_history)
+        frame = gym.spaces.Box(0, 255, (observation_height, observation_width, 3), np.uint8)
         self.observation_space = gym.spaces.Dict({
-            "pixels": gym.spaces.Dict({CAMERA: gym.spaces.Box(0, 255, (observation_height, observation_width, 3),
-                                                              np.uint8)}),
+            "pixels": gym.spaces.Dict({name: frame for name in self.cameras()}),
             "agent_pos": gym.spaces.Box(self.joint_low, self.joint_high, dtype=np.float32),
         })
         self.action_space = gym.spaces.Box(self.joint_low, self.joint_high, dtype=np.float32)
@@ -248,12 +268,13 @@ class SO101SweepEnv(gym.Env):
         self.distractor = check_distractor(distractor)
         self.distractor_shape = check_distractor_shape(distractor_shape)
         self.pan_end = check_pan_end(pan_end)
-        self.hide_robot = bool(hide_robot)
-        self._scene_option = mujoco.MjvOption()
-        if self.hide_robot:  # the robot's visual meshes (so101_env.ROBOT_VISUAL_GROUP) not drawn
-            from lerobot_temporalflow.sim.so101_env import ROBOT_VISUAL_GROUP
+        from lerobot_temporalflow.sim.so101_env import ROBOT_VISUAL_GROUP
 
-            self._scene_option.geomgroup[ROBOT_VISUAL_GROUP] = 0
+        self._scene_option = mujoco.MjvOption()
+        self._robot_free_option = mujoco.MjvOption()  # the robot's visual meshes (ROBOT_VISUAL_GROUP) not drawn
+        self._robot_free_option.geomgroup[ROBOT_VISUAL_GROUP] = 0
+        if self.hide_robot:
+            self._scene_option = self._robot_free_option
         self.spinner_phase, self.spinner_own_phase, self.t = 0, 0.0, 0
         self._spinner_frame = self._camera_axes()
         # rollout_log: a JSON-lines file each finished episode is appended to (per step: the pan before the step, the
@@ -323,10 +344,18 @@ class SO101SweepEnv(gym.Env):
         """(T + 1, 6) the scripted joints of the episode reset() drew (its posture, this env's amplitude)."""
         return scripted_joints(self.posture, pan_end=self.pan_end)
 
-    def _observation(self) -> dict:
-        return {"pixels": {CAMERA: self.render()}, "agent_pos": self.q.astype(np.float32)}
+    def cameras(self) -> tuple[str, ...]:
+        """The observation's cameras: CAMERA, and ROBOT_FREE_CAMERA with robot_free_history."""
+        return (CAMERA, ROBOT_FREE_CAMERA) if self.robot_free_history else (CAMERA,)
 
-    def render(self) -> np.ndarray:
+    def _observation(self) -> dict:
+        pixels = {CAMERA: self.render()}
+        if self.robot_free_history:
+            pixels[ROBOT_FREE_CAMERA] = self.render(robot=False)
+        return {"pixels": pixels, "agent_pos": self.q.astype(np.float32)}
+
+    def render(self, robot: bool = True) -> np.ndarray:
+        """The head camera's frame; ``robot=False``: with the robot's meshes not drawn (ROBOT_FREE_CAMERA's view)."""
         import mujoco
 
         if self._renderer is None:
@@ -335,7 +364,8 @@ class SO101SweepEnv(gym.Env):
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_comPos(self.model, self.data)  # the block light targets the block's subtree com
         mujoco.mj_camlight(self.model, self.data)
-        self._renderer.update_scene(self.data, camera=CAMERA, scene_option=self._scene_option)
+        self._renderer.update_scene(self.data, camera=CAMERA,
+                                    scene_option=self._scene_option if robot else self._robot_free_option)
         self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False  # as so101_env's twin render
         if self.distractor is not None:
             draw = self._add_spinner if self.distractor_shape == "spinner" else self._add_stripes
@@ -437,6 +467,8 @@ class SO101SweepEnvConfig(SO101FrontCameraEnvConfig):
     GYM_ID = GYM_ID
     STATE_DIM = ACTION_DIM = len(JOINT_NAMES)
     STATE_NAMES, ACTION_NAMES = tuple(STATE_NAMES), tuple(ACTION_NAMES)
+    # every camera it can give; camera_shapes() the ones these options do (ROBOT_FREE_CAMERA with robot_free_history)
+    CAMERAS = {CAMERA: (IMAGE_SIZE, IMAGE_SIZE), ROBOT_FREE_CAMERA: (IMAGE_SIZE, IMAGE_SIZE)}
 
     task: str | None = "SO101Sweep-v0"
     fps: int = FPS
@@ -454,12 +486,16 @@ class SO101SweepEnvConfig(SO101FrontCameraEnvConfig):
     pan_end: float = PAN_END
     # the positive control: the robot not drawn (the distractor the only motion in the image)
     hide_robot: bool = False
+    # the positive control with the robot in view: also the head camera without the robot (ROBOT_FREE_CAMERA), the
+    # view the policy's history reads (--policy.history_camera=observation.images.front_no_robot)
+    robot_free_history: bool = False
 
     def validate(self) -> None:
         super().validate()
         check_distractor(self.distractor)
         check_distractor_shape(self.distractor_shape)
         check_pan_end(self.pan_end)
+        check_robot_views(self.hide_robot, self.robot_free_history)
         if self.episode_length < TOTAL_STROKES * STROKE_FRAMES:
             raise ValueError(f"episode_length={self.episode_length}: the sweep needs {TOTAL_STROKES * STROKE_FRAMES} "
                              "steps at the demonstrations' speed")
@@ -475,7 +511,15 @@ class SO101SweepEnvConfig(SO101FrontCameraEnvConfig):
             kwargs["pan_end"] = self.pan_end
         if self.hide_robot:
             kwargs["hide_robot"] = True
+        if self.robot_free_history:
+            kwargs["robot_free_history"] = True
         return kwargs
+
+    def camera_shapes(self) -> dict[str, tuple[int, int]]:
+        shapes = super().camera_shapes()
+        if self.robot_free_history:
+            shapes[ROBOT_FREE_CAMERA] = shapes[CAMERA]
+        return shapes
 
 
 def project(env: SO101SweepEnv, points: np.ndarray) -> np.ndarray:
@@ -610,11 +654,14 @@ def distractor_picture(out_png, seed: int = 0, t: int = 30, distractor_shape: st
 
 
 # ----------------------------------------------------------------------------------------------- recording
-def dataset_features(height: int = IMAGE_SIZE, width: int = IMAGE_SIZE) -> dict:
+def dataset_features(height: int = IMAGE_SIZE, width: int = IMAGE_SIZE, robot_free_history: bool = False) -> dict:
     from lerobot_temporalflow.sim.so101 import front_camera_features
 
+    features = front_camera_features(height, width, STATE_NAMES, ACTION_NAMES)
+    if robot_free_history:  # the second view of the head camera (ROBOT_FREE_CAMERA), the same image feature
+        features[ROBOT_FREE_CAMERA_KEY] = dict(features[CAMERA_KEY])
     return {
-        **front_camera_features(height, width, STATE_NAMES, ACTION_NAMES),
+        **features,
         "labels.stroke": {"dtype": "int64", "shape": (1,), "names": ["stroke"]},
         "labels.pose_index": {"dtype": "int64", "shape": (1,), "names": ["k"]},
         "labels.direction": {"dtype": "int64", "shape": (1,), "names": ["direction"]},
@@ -651,7 +698,7 @@ def scripted_episode(env: SO101SweepEnv, seed: int) -> list[dict]:
             raise RuntimeError(f"seed {seed} frame {t}: the env's pose {env.q} is not the script's {joints[t]}")
         stroke, k, direction = pose_index(t)
         frames.append({
-            CAMERA_KEY: obs["pixels"][CAMERA],
+            **{f"observation.images.{name}": image for name, image in obs["pixels"].items()},
             "observation.state": obs["agent_pos"],
             "action": joints[t + 1].astype(np.float32),
             "labels.joint_pos": joints[t].astype(np.float32),
@@ -670,7 +717,8 @@ def scripted_episode(env: SO101SweepEnv, seed: int) -> list[dict]:
 def record_sweep_dataset(root, num_episodes: int, seed: int = 0, *, image_size: int = IMAGE_SIZE,
                          overwrite: bool = False, progress: bool = True,
                          distractor: str | None = None, distractor_shape: str = "spinner",
-                         pan_end: float = PAN_END, hide_robot: bool = False) -> SweepRecording:
+                         pan_end: float = PAN_END, hide_robot: bool = False,
+                         robot_free_history: bool = False) -> SweepRecording:
     """Record ``num_episodes`` scripted sweeps into a new LeRobotDataset v3 at ``root`` (written to a sibling temp
     dir and renamed: ``root`` is absent or complete). Episode i resets with the i-th draw of
     ``np.random.default_rng(seed)``; the embodiment for this image size and the simulator's robot masks (for
@@ -678,7 +726,8 @@ def record_sweep_dataset(root, num_episodes: int, seed: int = 0, *, image_size: 
     none) and ``distractor_shape`` (DISTRACTOR_SHAPES), kept in RECORDING_META; the joint trajectories, the labels'
     inputs and the robot masks of a seed are the same whatever it is. ``pan_end``: the sweep's amplitude
     (check_pan_end), kept there too, as is ``hide_robot`` (the robot not drawn; its masks and labels are the
-    same)."""
+    same) and ``robot_free_history`` (a second view of the head camera without the robot, ROBOT_FREE_CAMERA_KEY;
+    the labels and masks are then that view's, the camera the policy's history reads)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm.auto import tqdm
 
@@ -699,11 +748,13 @@ def record_sweep_dataset(root, num_episodes: int, seed: int = 0, *, image_size: 
     frames_total = ambiguous = 0
     with atomic_directory(root, overwrite) as tmp:
         env = SO101SweepEnv(image_size, image_size, distractor=distractor, distractor_shape=distractor_shape,
-                            pan_end=pan_end, hide_robot=hide_robot)
+                            pan_end=pan_end, hide_robot=hide_robot, robot_free_history=robot_free_history)
+        labelled_camera = ROBOT_FREE_CAMERA_KEY if robot_free_history else CAMERA_KEY  # the history's camera
         segment = RobotSegmenter(reference_scene_model(), image_size)
         try:
             ds = LeRobotDataset.create(repo_id=f"local/{root.name}", fps=FPS, root=tmp, robot_type="so101",
-                                       features=dataset_features(image_size, image_size), use_videos=False,
+                                       features=dataset_features(image_size, image_size, robot_free_history),
+                                       use_videos=False,
                                        video_backend=choose_video_backend())
             masks = []
             for s in tqdm(seeds, unit="ep", desc=f"so101 sweeps {root.name}", disable=not progress):
@@ -714,7 +765,7 @@ def record_sweep_dataset(root, num_episodes: int, seed: int = 0, *, image_size: 
                     ambiguous += int(f["labels.ambiguous"][0])
                 ds.save_episode()
             ds.finalize()
-            write_robot_masks(tmp, CAMERA_KEY, np.arange(len(masks)), np.stack(masks))
+            write_robot_masks(tmp, labelled_camera, np.arange(len(masks)), np.stack(masks))
             calib = front_camera_calibration(env.model, image_size, image_size)
         finally:
             segment.close()
@@ -724,13 +775,14 @@ def record_sweep_dataset(root, num_episodes: int, seed: int = 0, *, image_size: 
                 "env": {"gym_id": GYM_ID, "env_type": ENV_TYPE, "fps": FPS, "image_size": image_size, "task": TASK,
                         "stroke_frames": STROKE_FRAMES, "n_strokes": N_STROKES, "pre_roll_strokes": PRE_ROLL_STROKES,
                         "pan_end": pan_end, **({"hide_robot": True} if hide_robot else {}),
+                        **({"robot_free_history": True} if robot_free_history else {}),
                         "distractor": distractor or "",
                         **({"distractor_shape": distractor_shape, **distractor_geometry(distractor_shape, pan_end)}
                            if distractor else {})},
                 "calibration": {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in calib.items()},
                 "joint_names": list(JOINT_NAMES)}
         (tmp / RECORDING_META).write_text(json.dumps(meta, indent=1))
-        (tmp / "meta" / "so101_front.yaml").write_text(embodiment_yaml_text(calib))
+        (tmp / "meta" / "so101_front.yaml").write_text(embodiment_yaml_text(calib, labelled_camera))
     return report
 
 
@@ -751,10 +803,12 @@ def episode_seeds(num_episodes: int, seed: int) -> list[int]:
 
 
 def check_recording(root, num_episodes: int, seed: int, distractor: str | None = None,
-                    distractor_shape: str = "spinner", pan_end: float = PAN_END, hide_robot: bool = False) -> None:
+                    distractor_shape: str = "spinner", pan_end: float = PAN_END, hide_robot: bool = False,
+                    robot_free_history: bool = False) -> None:
     """Refuse a recording at ``root`` that is not record_sweep_dataset(num_episodes, seed, distractor=distractor,
-    distractor_shape=distractor_shape, pan_end=pan_end, hide_robot=hide_robot) (an experiment asked for other
-    episodes, another distractor, amplitude or robot visibility than the ones on disk), naming both."""
+    distractor_shape=distractor_shape, pan_end=pan_end, hide_robot=hide_robot,
+    robot_free_history=robot_free_history) (an experiment asked for other episodes, another distractor, amplitude,
+    robot visibility or views than the ones on disk), naming both."""
     meta_path = Path(root) / RECORDING_META
     if not meta_path.is_file():
         raise FileNotFoundError(f"{meta_path}: not a sweep recording (no {RECORDING_META})")
@@ -777,6 +831,11 @@ def check_recording(root, num_episodes: int, seed: int, distractor: str | None =
         raise ValueError(f"{meta_path}: the recording's robot is {'hidden' if held_hidden else 'drawn'}, expected "
                          f"{'hidden' if hide_robot else 'drawn'} (hide_robot); record it again elsewhere or ask for "
                          "what it holds")
+    held_free = bool(meta["env"].get("robot_free_history", False))
+    if held_free != bool(robot_free_history):
+        raise ValueError(f"{meta_path}: the recording {'has' if held_free else 'has no'} robot-free history view "
+                         f"({ROBOT_FREE_CAMERA_KEY}), expected {'one' if robot_free_history else 'none'} "
+                         "(robot_free_history); record it again elsewhere or ask for what it holds")
     found = meta["report"]["episode_seeds"]
     if found != episode_seeds(num_episodes, seed):
         raise ValueError(f"{meta_path}: the recording holds {len(found)} episodes (first reset seeds {found[:2]}), "
@@ -815,6 +874,9 @@ def main(argv=None):
     pic.add_argument("--seed", type=int, default=0)
     for sp in (r, pic):
         sp.add_argument("--hide-robot", action="store_true", help="do not draw the robot (the positive control)")
+    r.add_argument("--robot-free-history", action="store_true",
+                   help=f"also record the head camera without the robot ({ROBOT_FREE_CAMERA_KEY}), labelled: the "
+                        "history view of the positive control with the robot in view")
     for sp in (r, m, pic):
         sp.add_argument("--distractor-shape", default="spinner", choices=list(DISTRACTOR_SHAPES))
         sp.add_argument("--pan-end", type=float, default=PAN_END,
@@ -824,7 +886,8 @@ def main(argv=None):
     if a.cmd == "record":
         rep = record_sweep_dataset(a.root, a.num_episodes, a.seed, image_size=a.image_size, overwrite=a.overwrite,
                                    progress=not a.no_progress, distractor=a.distractor or None,
-                                   distractor_shape=a.distractor_shape, pan_end=a.pan_end, hide_robot=a.hide_robot)
+                                   distractor_shape=a.distractor_shape, pan_end=a.pan_end, hide_robot=a.hide_robot,
+                                   robot_free_history=a.robot_free_history)
         print(rep)
         if a.label:
             print(label_sweep_dataset(a.root))

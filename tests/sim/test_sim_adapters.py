@@ -91,9 +91,11 @@ def test_every_env_type_the_plugin_registers_is_a_complete_sim_env_config():
         cfg = cls()  # the contract is checked here
         assert cfg.type == name and cfg.gym_id in gym.registry and cfg.package_name == cls.__module__
         assert cfg.gym_kwargs["max_episode_steps"] == cfg.episode_length
-        assert list(cfg.features) == ["action", "agent_pos", *(f"pixels/{c}" for c in cls.CAMERAS)]
+        cameras = list(cfg.camera_shapes())  # the default options' cameras, a subset of CAMERAS
+        assert cameras and set(cameras) <= set(cls.CAMERAS), name
+        assert list(cfg.features) == ["action", "agent_pos", *(f"pixels/{c}" for c in cameras)]
         assert cfg.features_map == {"action": "action", "agent_pos": "observation.state",
-                                    **{f"pixels/{c}": f"observation.images.{c}" for c in cls.CAMERAS}}
+                                    **{f"pixels/{c}": f"observation.images.{c}" for c in cameras}}
 
 
 def test_a_new_adapter_gets_lerobots_env_plumbing_from_the_base():

@@ -3,7 +3,8 @@ robot's motion is small in the head camera while the distractor keeps its own (d
 is the default one scaled, still succeeds and keeps its bitwise twins; the stripes move as many pixels as at the
 default amplitude while the arm moves fewer; the amplitude travels with the recording, the env config, the rollout
 logs and the runner's results, and every mismatch or bad value is refused naming both sides. The positive control
-(``hide_robot``) draws no robot, so the distractor is the only motion left in the image."""
+(``hide_robot``) draws no robot, so the distractor is the only motion left in the image; the one with the robot in
+view (``robot_free_history``) records the head camera again without the robot, the view the history rows read."""
 
 import argparse
 import json
@@ -123,11 +124,11 @@ def test_a_recording_keeps_its_amplitude_and_results_of_another_are_refused(tmp_
     (kept / "queries_l0_seed0.json").write_text(json.dumps({"row": "queries_l0", "seed": 0, "steps": 10,
                                                              "batch_size": 4, "pan_end": SMALL}))
     a = argparse.Namespace(results=str(kept), distractor=False, pan_end=None, steps=10, batch_size=4)
-    with pytest.raises(SystemExit, match=r"amplitude pan_end=0.2, this run asks for 0.7"):
+    with pytest.raises(SystemExit, match=r"amplitude pan_end=0.2, this run asks for amplitude pan_end=default \(--pan-end\)"):
         runner.row_seed(tmp_path / "out", "queries_l0", 0, a)
     (kept / "queries_l0_seed0.json").write_text(json.dumps({"row": "queries_l0", "seed": 0, "steps": 10,
                                                              "batch_size": 4}))
-    with pytest.raises(SystemExit, match=r"amplitude pan_end=default, this run asks for 0.2"):
+    with pytest.raises(SystemExit, match=r"amplitude pan_end=default, this run asks for amplitude pan_end=0.2"):
         runner.row_seed(tmp_path / "out", "queries_l0", 0, argparse.Namespace(**{**vars(a), "pan_end": SMALL}))
     assert runner.row_seed(tmp_path / "out", "queries_l0", 0, a)["steps"] == 10  # the same amplitude: kept
 
@@ -173,11 +174,95 @@ def test_the_positive_control_draws_no_robot_and_keeps_the_distractor(tmp_path):
     (kept / "queries_l0_seed0.json").write_text(json.dumps({"row": "queries_l0", "seed": 0, "steps": 10,
                                                              "batch_size": 4, "pan_end": SMALL,
                                                              "distractor_shape": "stripes"}))
-    with pytest.raises(SystemExit, match=r"measured with the robot drawn, this run asks for it hidden"):
+    with pytest.raises(SystemExit, match=r"measured with the robot drawn, this run asks for the robot hidden \(--hide-robot\)"):
         runner.row_seed(tmp_path / "out", "queries_l0", 0,
                         argparse.Namespace(**vars(a), results=str(kept), steps=10, batch_size=4))
     res = subprocess.run([sys.executable, str(REPO / "examples" / "so101_sweep_experiment.py"),
                           f"--out={tmp_path / 'exp'}", "--hide-robot", "--record-only", "--results="],
                          env=_env(), capture_output=True, text=True, timeout=300, cwd=tmp_path)
-    assert res.returncode == 2 and "--hide-robot is the distractor regime's positive control: add --distractor" \
+    assert res.returncode == 2 and "--hide-robot is a positive control of the distractor regime: add --distractor" \
         in res.stderr, res.stderr[-3000:]
+
+
+def test_the_robot_free_history_view_is_the_hidden_robot_frame_beside_the_drawn_one(tmp_path, monkeypatch):
+    """robot_free_history: the observation has the head camera as it is and, as ROBOT_FREE_CAMERA, the frame the
+    hidden-robot env renders (bit for bit); the recording holds both views, labels that view (the history's) and
+    keeps the setting; the config declares the second camera; the runner reads the history rows' history from it
+    and refuses results, recordings and flags of the other setting."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    kw = dict(pan_end=SMALL, distractor="correlated", distractor_shape="stripes")
+    envs = [SO101SweepEnv(robot_free_history=True, **kw), SO101SweepEnv(hide_robot=True, **kw), SO101SweepEnv(**kw)]
+    try:
+        obs = []
+        for t in (24, 28):
+            frames = []
+            for env in envs:
+                env.reset(seed=SEED)
+                env.q, env.t = env.demonstration()[t].copy(), t
+                frames.append(env._observation()["pixels"])
+            obs.append(frames)
+        for free, hidden, drawn in obs:
+            assert list(free) == ["front", so101_sweep.ROBOT_FREE_CAMERA]
+            assert np.array_equal(free[so101_sweep.ROBOT_FREE_CAMERA], hidden["front"])
+            assert np.array_equal(free["front"], drawn["front"])
+            assert (np.any(free["front"] != free[so101_sweep.ROBOT_FREE_CAMERA], -1)).sum() > 100  # the arm
+        moved = np.any(obs[0][0][so101_sweep.ROBOT_FREE_CAMERA] != obs[1][0][so101_sweep.ROBOT_FREE_CAMERA], -1)
+        assert moved.sum() > 200 and not moved[64:].any()  # in the history view only the band moves
+        assert set(envs[0].observation_space["pixels"]) == {"front", so101_sweep.ROBOT_FREE_CAMERA}
+    finally:
+        for env in envs:
+            env.close()
+    with pytest.raises(ValueError, match=r"hide_robot=True and robot_free_history=True: expected one of the two"):
+        SO101SweepEnv(hide_robot=True, robot_free_history=True)
+
+    root = tmp_path / "free"
+    so101_sweep.record_sweep_dataset(root, 1, 7, progress=False, pan_end=SMALL, robot_free_history=True, **{
+        k: v for k, v in kw.items() if k != "pan_end"})
+    ds = LeRobotDataset("local/free", root=root)
+    assert list(ds.meta.camera_keys) == [so101_sweep.CAMERA_KEY, so101_sweep.ROBOT_FREE_CAMERA_KEY]
+    assert so101_sweep.ROBOT_FREE_CAMERA_KEY in (root / "meta" / "so101_front.yaml").read_text()  # labels: that view
+    so101_sweep.check_recording(root, 1, 7, "correlated", "stripes", SMALL, robot_free_history=True)
+    with pytest.raises(ValueError, match=r"the recording has robot-free history view .*expected none"):
+        so101_sweep.check_recording(root, 1, 7, "correlated", "stripes", SMALL)
+    # the single-frame key is every camera's bytes: twins (same pose, the same episode) still share it
+    keys = analysis.observation_keys(root)
+    k = np.asarray(ds.hf_dataset.with_format("numpy")["labels.pose_index"]).reshape(-1)
+    scored = np.asarray(ds.hf_dataset.with_format("numpy")["labels.scored"]).reshape(-1).astype(bool)
+    twins = np.flatnonzero(scored & (k == 10))
+    assert len(twins) >= 2 and len({keys[i] for i in twins}) == 1
+
+    cfg = parse_env_flags(["--env.type=so101_sweep", "--env.robot_free_history=true", "--env.distractor=correlated"])
+    assert cfg.gym_kwargs["robot_free_history"] is True
+    assert set(cfg.features) == {"action", "agent_pos", "pixels/front", f"pixels/{so101_sweep.ROBOT_FREE_CAMERA}"}
+    assert cfg.features_map[f"pixels/{so101_sweep.ROBOT_FREE_CAMERA}"] == so101_sweep.ROBOT_FREE_CAMERA_KEY
+    with pytest.raises(Exception) as err:  # draccus wraps the config's ValueError
+        parse_env_flags(["--env.type=so101_sweep", "--env.robot_free_history=true", "--env.hide_robot=true"])
+    assert "expected one of the two positive controls" in str(err.value.__cause__)
+
+    a = argparse.Namespace(distractor=True, distractor_shape="stripes", pan_end=SMALL, robot_free_history=True,
+                           steps=10, batch_size=4, lr=5e-4, save_every=5, nice=0, init_from="")
+    assert runner.variant_fields(a) == {"pan_end": SMALL, "robot_free_history": True}
+    commands = []
+    monkeypatch.setattr(runner, "run_logged", lambda cmd, log: commands.append(cmd))
+    for row in ("queries_l0", "pi05"):
+        with pytest.raises(RuntimeError, match="wrote no checkpoint"):  # lerobot-train not run: only its flags
+            runner.train_stage(tmp_path / row, root, row, 0, a)
+    history = f"--policy.history_camera={so101_sweep.ROBOT_FREE_CAMERA_KEY}"
+    assert history in commands[0] and not any(c.startswith("--policy.history_camera") for c in commands[1])
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    (kept / "queries_l0_seed0.json").write_text(json.dumps({"row": "queries_l0", "seed": 0, "steps": 10,
+                                                             "batch_size": 4, "pan_end": SMALL,
+                                                             "distractor_shape": "stripes"}))
+    with pytest.raises(SystemExit, match=r"measured with the history from the head camera, this run asks for the "
+                                         r"history from the robot-free view \(--robot-free-history\)"):
+        runner.row_seed(tmp_path / "out", "queries_l0", 0, argparse.Namespace(**vars(a), results=str(kept)))
+    for flags, message in ((["--robot-free-history"], "--robot-free-history is a positive control of the "
+                                                      "distractor regime: add --distractor"),
+                           (["--robot-free-history", "--hide-robot", "--distractor"],
+                            "--hide-robot and --robot-free-history are two positive controls: ask for one")):
+        res = subprocess.run([sys.executable, str(REPO / "examples" / "so101_sweep_experiment.py"),
+                              f"--out={tmp_path / 'exp'}", *flags, "--record-only", "--results="],
+                             env=_env(), capture_output=True, text=True, timeout=300, cwd=tmp_path)
+        assert res.returncode == 2 and message in res.stderr, res.stderr[-3000:]
