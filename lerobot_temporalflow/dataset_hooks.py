@@ -130,6 +130,15 @@ def join_labels(cfg, dataset):
     return join_training_labels(dataset, cfg.policy, cfg.rename_map)
 
 
+def training_delta_timestamps(cfg, ds_meta, rename_map: dict[str, str] | None = None) -> dict[str, list[float]] | None:
+    """The delta_timestamps lerobot-train gives ``cfg``'s dataset with the hooks installed (_history_offsets), for
+    the plugin's own readers of a dataset (diagnostics, the held-out measures): the history camera alone at its
+    offsets, every other camera its current frame only."""
+    from lerobot.datasets.factory import resolve_delta_timestamps
+
+    return _history_offsets(resolve_delta_timestamps)(cfg, ds_meta, rename_map)
+
+
 def install() -> None:
     """lerobot-train's dataset construction, through lerobot_glue's table (the package re-exports and lerobot_train's
     own ``from lerobot.datasets import make_train_eval_datasets`` binding included)."""

@@ -188,7 +188,6 @@ def load(checkpoint, dataset_root, device: str = "cpu"):
     With labels, the dataset is training's: data.training_labels.join_training_labels checks them as the plugin's
     make_dataset hook does (freshness, offsets, camera) and joins them to every item."""
     from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
@@ -197,6 +196,7 @@ def load(checkpoint, dataset_root, device: str = "cpu"):
     from .data.attach import FlowLabelDataset
     from .data.label_store import read_info
     from .data.training_labels import has_flow_labels, join_training_labels
+    from .dataset_hooks import training_delta_timestamps
     from .video_backend import choose_video_backend
 
     checkpoint, root = Path(checkpoint), Path(dataset_root).resolve()
@@ -204,7 +204,7 @@ def load(checkpoint, dataset_root, device: str = "cpu"):
         raise FileNotFoundError(f"--checkpoint {checkpoint}: no config.json (expected a pretrained_model directory)")
     if not (root / "meta" / "info.json").is_file():
         raise FileNotFoundError(f"--dataset-root {root}: no meta/info.json (expected a LeRobotDataset root)")
-    fps = read_info(root).get("fps")  # the history offsets become timestamps with it (resolve_delta_timestamps)
+    fps = read_info(root).get("fps")  # the history offsets become timestamps with it (training_delta_timestamps)
     if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not fps > 0:
         raise ValueError(f"--dataset-root {root}: meta/info.json has fps={fps!r}, expected the dataset's frame rate "
                          "in Hz (a positive number, as LeRobot writes it)")
@@ -215,7 +215,7 @@ def load(checkpoint, dataset_root, device: str = "cpu"):
     meta = LeRobotDatasetMetadata(f"local/{root.name}", root=root)
     check_dataset_features(cfg, meta, checkpoint)
     ds = LeRobotDataset(f"local/{root.name}", root=root, video_backend=choose_video_backend(),
-                        delta_timestamps=resolve_delta_timestamps(cfg, meta))
+                        delta_timestamps=training_delta_timestamps(cfg, meta))
     policy = get_policy_class(cfg.type).from_pretrained(str(checkpoint), config=cfg)
     policy.eval()
     pre, _ = make_pre_post_processors(cfg, pretrained_path=str(checkpoint))

@@ -108,18 +108,19 @@ def offline_action_loss(checkpoint: Path, dataset_root: Path, *, max_frames: int
     and time draws so models are compared on identical samples."""
     import torch
     from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
     import lerobot_policy_temporalflow  # noqa: F401  registers the policy type
+
+    from lerobot_temporalflow.dataset_hooks import training_delta_timestamps
 
     dataset_root = Path(dataset_root).resolve()
     cfg = PreTrainedConfig.from_pretrained(str(checkpoint))
     cfg.flow_loss_weight = 0.0  # the held-out set's action term only; flow labels are not needed
     meta_ds = LeRobotDataset(f"local/{dataset_root.name}", root=dataset_root, video_backend=choose_video_backend())
     ds = LeRobotDataset(f"local/{dataset_root.name}", root=dataset_root, video_backend=choose_video_backend(),
-                        delta_timestamps=resolve_delta_timestamps(cfg, meta_ds.meta))
+                        delta_timestamps=training_delta_timestamps(cfg, meta_ds.meta))
     policy = get_policy_class(cfg.type).from_pretrained(str(checkpoint), config=cfg)
     policy.eval()
     pre, _ = make_pre_post_processors(cfg, pretrained_path=str(checkpoint))

@@ -328,3 +328,31 @@ def test_a_sidecar_copied_from_another_dataset_says_so(sidecar_checkpoint, check
     assert code == 2 and len(lines) == 1, lines
     assert "stale flow labels: they belong to another dataset" in lines[0] and "dataset_fingerprint" in lines[0]
     assert "history_camera" not in lines[0] and f"lerobot-temporalflow-label {root} " in lines[0]
+
+
+
+def test_the_diagnostics_dataset_is_trainings_the_history_camera_alone_at_its_offsets(checkpoints, tiny_dataset,
+                                                                                      monkeypatch):
+    """load() reads items as lerobot-train's hooked dataset does (dataset_hooks.training_delta_timestamps), also in a
+    process where the plugin's hooks are not installed (the runner's measure subprocess): the history camera at
+    [-15, -8, 0], every other camera its current frame only (no frame decoded that training never sees); pi05 every
+    camera at its current frame."""
+    import lerobot.datasets.factory as factory
+
+    from lerobot_temporalflow.diagnostics import load
+    from tests.policy.tiny import WRIST
+
+    # LeRobot's own resolver, as a process without the hooks has it (functools.wraps keeps it as __wrapped__)
+    original = getattr(factory.resolve_delta_timestamps, "__wrapped__", factory.resolve_delta_timestamps)
+    monkeypatch.setattr(factory, "resolve_delta_timestamps", original)
+
+    current = tiny_dataset[30]
+    for mode in ("queries", "none"):
+        _, _, ds, _, _ = load(checkpoints[mode], tiny_dataset.root)
+        item = ds[30]
+        assert item[WRIST].shape == current[WRIST].shape and item[WRIST].ndim == 3, mode  # (C, H, W)
+        if mode == "queries":
+            assert item[HEAD].shape == (3, *current[HEAD].shape)  # (T=3, C, H, W): t-15, t-8, t
+            assert torch.equal(item[HEAD][-1], current[HEAD])
+        else:
+            assert item[HEAD].shape == current[HEAD].shape, mode
